@@ -1,0 +1,116 @@
+"""Online interaction: the DQN behaviour agent that makes offline datasets, online VQ-DQN,
+and the random policy. Every transition experienced is kept, as d3rlpy's recipe does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cq2l_ros.data.dataset import ReplayBuffer, Transitions, row_width
+from cq2l_ros.envs import env_spec
+from cq2l_ros.evaluation import make_env
+from cq2l_ros.learners import Learner, LearnerConfig, make_config
+
+
+@dataclass
+class OnlineConfig:
+    """The interaction loop around a learner."""
+
+    steps: int = 100_000
+    epsilon: float = 0.3  # constant epsilon-greedy
+    update_every: int = 1  # one update per this many interactions
+    learning_starts: int = 0
+    buffer_size: int = 1_000_000
+    seed: int = 0
+
+
+def behavior_learner_config(env_id: str, seed: int = 0) -> LearnerConfig:
+    """The paper's (d3rlpy's) behaviour DQN: MLP 256-256, Adam lr 0.001, batch 32,
+    target network copied every 100 updates, no double Q, no penalty.
+    """
+    return replace(
+        make_config("vqdqn", env_id=env_id, seed=seed),
+        qfunction="mlp",
+        mlp_hidden=(256, 256),
+        batch_size=32,
+        learning_rates={"weights": 0.001},
+    )
+
+
+def run_online(
+    learner: Learner | None,
+    env_id: str,
+    config: OnlineConfig,
+    progress: Callable[[int, int], None] | None = None,
+) -> Transitions:
+    """Interact for ``config.steps`` steps, epsilon-greedy over ``learner`` (uniform random
+    actions when ``learner`` is None), updating it from its replay buffer; returns every
+    transition experienced, in order.
+    """
+    spec = env_spec(env_id)
+    rng = np.random.default_rng(config.seed)
+    env = make_env(env_id)
+    buffer = ReplayBuffer(spec.obs_dim, config.buffer_size)
+    log = np.zeros((config.steps, row_width(spec.obs_dim)))
+    d = spec.obs_dim
+    obs, _ = env.reset(seed=config.seed)
+    try:
+        for step in range(config.steps):
+            if learner is None or rng.random() < config.epsilon:
+                action = int(rng.integers(spec.n_actions))
+            else:
+                action = learner.act(np.asarray(obs, dtype=float))
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            row = log[step]
+            row[:d], row[d], row[d + 1] = obs, action, reward
+            row[d + 2 : 2 * d + 2], row[2 * d + 2], row[2 * d + 3] = next_obs, terminated, truncated
+            if learner is not None:
+                buffer.add_rows(row[None])
+                if step >= config.learning_starts and step % config.update_every == 0:
+                    learner.update(buffer.sample(learner.rng, learner.config.batch_size))
+            obs = next_obs
+            if terminated or truncated:
+                obs, _ = env.reset()
+            if progress is not None and (step + 1) % 1000 == 0:
+                progress(step + 1, config.steps)
+    finally:
+        env.close()
+    return Transitions.from_rows(log, d)
+
+
+def collect_dataset(
+    env_id: str,
+    steps: int = 100_000,
+    policy: str = "dqn",
+    seed: int = 0,
+    epsilon: float = 0.3,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[Transitions, dict]:
+    """An offline dataset: ``policy`` "dqn" (the behaviour agent trained online) or "random".
+
+    Returns the transitions and the metadata to store with them.
+    """
+    if policy not in ("dqn", "random"):
+        raise ValueError(f"policy must be 'dqn' or 'random', got {policy!r}")
+    learner = Learner(behavior_learner_config(env_id, seed)) if policy == "dqn" else None
+    config = OnlineConfig(steps=steps, epsilon=epsilon, seed=seed)
+    transitions = run_online(learner, env_id, config, progress)
+    returns = transitions.episode_returns()
+    metadata = {
+        "env_id": env_id,
+        "obs_dim": env_spec(env_id).obs_dim,
+        "behavior": policy,
+        "steps": steps,
+        "epsilon": epsilon if policy == "dqn" else 1.0,
+        "seed": seed,
+        "env_seed": seed,
+        "episodes": int(len(returns)),
+        "mean_return": float(np.mean(returns)) if len(returns) else None,
+        "max_return": float(np.max(returns)) if len(returns) else None,
+    }
+    if learner is not None:
+        metadata["behavior_config"] = learner.config.to_dict()
+    return transitions, metadata

@@ -1,0 +1,364 @@
+"""The ``cq2l`` command: collect datasets, train, evaluate, benchmark, run the demo.
+
+Exit codes: 0 success; 2 bad input (a one-line reason on stderr); 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from cq2l_ros.envs import DEFAULT_ENV, ENVS
+
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """Bad input: reported as one line, exit code 2."""
+
+
+class Progress:
+    """A progress line on stderr: rewritten in place on a terminal, every ~10% otherwise."""
+
+    def __init__(self, label: str, total: int, enabled: bool = True) -> None:
+        self.label, self.total, self.enabled = label, max(1, total), enabled
+        self.tty = sys.stderr.isatty()
+        self.start = time.perf_counter()
+        self._last_decile = -1
+
+    def update(self, done: int, extra: str = "") -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, done / self.total)
+        elapsed = time.perf_counter() - self.start
+        eta = elapsed / frac - elapsed if frac > 0 else 0.0
+        bar = "#" * int(frac * 30)
+        line = f"{self.label} [{bar:<30}] {done}/{self.total} {elapsed:5.0f}s eta {eta:4.0f}s {extra}"
+        if self.tty:
+            sys.stderr.write("\r" + line[:160].ljust(160))
+            if done >= self.total:
+                sys.stderr.write("\n")
+        elif int(frac * 10) != self._last_decile or extra:
+            self._last_decile = int(frac * 10)
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+
+def _emit(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
+    print(json.dumps(data, indent=2, default=str) if getattr(args, "json", False) else text)
+
+
+def _env_arg(parser: argparse.ArgumentParser, default: str | None = DEFAULT_ENV) -> None:
+    parser.add_argument(
+        "--env", default=default, choices=sorted(ENVS),
+        help=f"gymnasium environment id (default: {default or 'from the bag metadata'})",
+    )
+
+
+# ---- collect ------------------------------------------------------------------------
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    """`cq2l collect`: make a dataset bag."""
+    from cq2l_ros.behavior import collect_dataset
+    from cq2l_ros.data.bags import write_bag
+
+    out = Path(args.out or f"{args.env.split('-')[0].lower()}_{args.policy}_{args.steps}")
+    if out.exists():
+        raise CliError(f"{out} exists already; choose another --out")
+    if args.steps < 1:
+        raise CliError("--steps must be >= 1")
+    bar = Progress(f"collect {args.env}", args.steps, not args.quiet)
+    transitions, meta = collect_dataset(
+        args.env, args.steps, args.policy, args.seed, args.epsilon, lambda s, n: bar.update(s)
+    )
+    write_bag(out, transitions, args.storage, meta, args.rows_per_message)
+    meta["path"] = str(out)
+    meta["storage"] = args.storage
+    _emit(args, meta, f"wrote {out}: {len(transitions)} transitions, {meta['episodes']} episodes, "
+          f"mean return {meta['mean_return']:.1f}, max {meta['max_return']:.0f}")
+    return 0
+
+
+# ---- datasets -----------------------------------------------------------------------
+
+
+def _parse_range(text: str, what: str) -> tuple[int, int]:
+    try:
+        a, b = text.split(":")
+        start, stop = int(a or 0), int(b)
+    except ValueError:
+        raise CliError(f"{what} must look like START:STOP, got {text!r}") from None
+    if not 0 <= start < stop:
+        raise CliError(f"{what} needs 0 <= START < STOP, got {text!r}")
+    return start, stop
+
+
+def load_dataset(args: argparse.Namespace):
+    """Bags -> (transitions, env_id, description) honouring the subset options."""
+    from cq2l_ros.data.bags import BagError, read_bags
+    from cq2l_ros.envs import env_spec
+
+    env_id = args.env
+    obs_dim = env_spec(env_id).obs_dim if env_id else None
+    n_actions = env_spec(env_id).n_actions if env_id else None
+    try:
+        contents = read_bags(args.bags, obs_dim, n_actions)
+    except BagError as err:
+        raise CliError(str(err)) from None
+    if env_id is None:
+        env_id = contents.metadata.get("env_id")
+        if env_id not in ENVS:
+            raise CliError(f"{args.bags[0]}: bag metadata names no known environment; pass --env")
+        spec = env_spec(env_id)
+        if contents.transitions.obs_dim != spec.obs_dim:
+            raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit {env_id}")
+    data = contents.transitions
+    described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
+    try:
+        if args.episodes is not None:
+            data = data.select_episodes(range(args.episodes))
+            described += f", first {args.episodes} episodes"
+        if args.episode_range:
+            start, stop = _parse_range(args.episode_range, "--episode-range")
+            data = data.select_episodes(range(start, stop))
+            described += f", episodes {start}:{stop}"
+        if args.window:
+            start, stop = _parse_range(args.window, "--window")
+            if stop > len(data):
+                raise CliError(f"--window {args.window} reaches past the {len(data)} transitions")
+            data = data.take(slice(start, stop))
+            described += f", transitions {start}:{stop}"
+    except ValueError as err:
+        raise CliError(str(err)) from None
+    return data, env_id, described
+
+
+def _add_dataset_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bags", nargs="+", help="rosbag2 bag directories or .mcap/.db3 files")
+    _env_arg(parser, None)
+    parser.add_argument("--episodes", type=int, help="train on the first K episodes only")
+    parser.add_argument("--episode-range", help="train on episodes START:STOP only")
+    parser.add_argument("--window", help="train on transitions START:STOP only")
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """`cq2l info`: summarise bags."""
+    import numpy as np
+
+    data, env_id, described = load_dataset(args)
+    returns = data.episode_returns()
+    info = {
+        "env_id": env_id, "transitions": len(data), "episodes": len(returns),
+        "mean_return": float(np.mean(returns)), "max_return": float(np.max(returns)),
+        "min_return": float(np.min(returns)),
+    }
+    _emit(args, info, f"{env_id}: {described}; {len(returns)} episodes, return mean {info['mean_return']:.1f} "
+          f"min {info['min_return']:.0f} max {info['max_return']:.0f}")
+    return 0
+
+
+# ---- train --------------------------------------------------------------------------
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """`cq2l train`: offline training from bags."""
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+    from cq2l_ros.learners import PRESETS, Learner, make_config
+    from cq2l_ros.training import train_offline, write_curve_csv
+
+    if args.learner not in PRESETS:
+        raise CliError(f"unknown learner {args.learner!r}; known: {', '.join(PRESETS)}")
+    if args.steps < 1:
+        raise CliError("--steps must be >= 1")
+    data, env_id, described = load_dataset(args)
+    out = Path(args.out)
+    ckpt_path = out / "checkpoint.json"
+    if args.resume and ckpt_path.exists():
+        try:
+            learner = Learner.from_checkpoint(Checkpoint.load(ckpt_path))
+        except (CheckpointError, ValueError) as err:
+            raise CliError(f"cannot resume: {err}") from None
+        if learner.config.env_id != env_id:
+            raise CliError(f"cannot resume: {ckpt_path} was trained on {learner.config.env_id}, data is {env_id}")
+    else:
+        overrides = {
+            "env_id": env_id, "seed": args.seed, "alpha": args.alpha, "gamma": args.gamma,
+            "batch_size": args.batch_size, "n_layers": args.layers, "encoding": args.encoding,
+        }
+        try:
+            learner = Learner(make_config(args.learner, **overrides))
+        except ValueError as err:
+            raise CliError(str(err)) from None
+    bar = Progress(f"train {args.learner} {env_id}", args.steps, not args.quiet)
+
+    def progress(done: int, total: int, point) -> None:
+        extra = f"return {point.mean_return:.1f}" if point is not None else ""
+        bar.update(done, extra)
+
+    meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner}
+    result = train_offline(
+        learner, data, args.steps, args.eval_every, args.eval_episodes,
+        ckpt_path, args.checkpoint_every, meta, progress,
+    )
+    write_curve_csv(out / "curve.csv", result.curve)
+    summary = {
+        "learner": args.learner, "env_id": env_id, "seed": learner.config.seed, "updates": learner.updates,
+        "alpha": learner.config.alpha, "parameters": learner.networks[learner.policy_names[0]].num_parameters,
+        "final_mean_return": result.final.mean, "final_std_return": result.final.std,
+        "train_seconds": round(result.train_seconds, 2), "wall_seconds": round(result.wall_seconds, 2),
+        "checkpoint": str(ckpt_path), "curve": str(out / "curve.csv"), "dataset": described,
+    }
+    _emit(args, summary, f"{args.learner} on {env_id} ({described}): {learner.updates} updates, final return "
+          f"{result.final.mean:.1f} +- {result.final.std:.1f}; train {result.train_seconds:.1f}s, "
+          f"wall {result.wall_seconds:.1f}s; checkpoint {ckpt_path}")
+    return 0
+
+
+# ---- evaluate -----------------------------------------------------------------------
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """`cq2l evaluate`: greedy episodes of a checkpoint."""
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
+    from cq2l_ros.evaluation import evaluate_policy
+
+    try:
+        checkpoint = Checkpoint.load(args.checkpoint)
+    except CheckpointError as err:
+        raise CliError(str(err)) from None
+    env_id = args.env or checkpoint.metadata.get("env_id")
+    if env_id not in ENVS:
+        raise CliError(f"{args.checkpoint}: no known environment in the metadata; pass --env")
+    policy = GreedyPolicy(checkpoint)
+    if policy.obs_dim != ENVS[env_id].obs_dim or policy.n_actions != ENVS[env_id].n_actions:
+        raise CliError(f"{args.checkpoint}: model ({policy.obs_dim} inputs, {policy.n_actions} actions) does not fit {env_id}")
+    result = evaluate_policy(lambda o: int(policy.act(o)), env_id, args.episodes, args.seed)
+    data = {"env_id": env_id, "episodes": args.episodes, "mean_return": result.mean, "std_return": result.std,
+            "returns": result.returns}
+    _emit(args, data, f"{env_id}: mean return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} episodes")
+    return 0
+
+
+# ---- bench --------------------------------------------------------------------------
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """`cq2l bench`: the core benchmark."""
+    from cq2l_ros.bench import format_report, run_bench
+
+    pennylane = False if args.no_pennylane else None
+    progress = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.quiet else (lambda _m: None)
+    try:
+        report = run_bench(args.envs, pennylane, args.quick, args.memory_calls, progress)
+    except RuntimeError as err:
+        raise CliError(str(err)) from None
+    _emit(args, report, format_report(report))
+    return 0
+
+
+# ---- demo ---------------------------------------------------------------------------
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """`cq2l demo`: the full pipeline over DDS."""
+    from cq2l_ros.demo import run_demo
+
+    return run_demo(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="cq2l", description="Offline CQ2L (conservative quantum Q-learning) for ROS 2: "
+        "collect datasets, train, evaluate, benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("collect", help="make an offline dataset bag with the behaviour agent or a random policy")
+    _env_arg(p)
+    p.add_argument("--steps", type=int, default=100_000, help="environment steps (default 100000)")
+    p.add_argument("--policy", choices=["dqn", "random"], default="dqn", help="behaviour policy (default dqn)")
+    p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment (default 0)")
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default mcap)")
+    p.add_argument("--rows-per-message", type=int, default=1, help="transitions per message (default 1)")
+    p.add_argument("--out", help="bag directory to create (default derived from env, policy, steps)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("info", help="summarise the transitions in bags")
+    _add_dataset_args(p)
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("train", help="train a learner offline from bags")
+    _add_dataset_args(p)
+    p.add_argument("--learner", default="cq2l", help="cq2l, cq2l_d, cq2l_c, vqdqn, cql_mlp, cq2l_single (default cq2l)")
+    p.add_argument("--steps", type=int, default=20_000, help="total updates (default 20000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and sampling (default 0)")
+    p.add_argument("--alpha", type=float, help="conservative penalty weight (default: the learner's, 1.0)")
+    p.add_argument("--gamma", type=float, help="discount (default 0.99)")
+    p.add_argument("--batch-size", type=int, help="batch size (default 16)")
+    p.add_argument("--layers", type=int, help="circuit layers (default: the environment's, 5)")
+    p.add_argument("--encoding", choices=["linear", "arctan"], help="encoding RX(lam*s) or RX(arctan(lam*s))")
+    p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations (default 1000)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation (default 10)")
+    p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints (default 1000)")
+    p.add_argument("--out", default="runs/train", help="folder for checkpoint.json and curve.csv (default runs/train)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json if it exists")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="greedy episodes of a checkpoint in its environment")
+    p.add_argument("checkpoint", help="checkpoint JSON file")
+    _env_arg(p, None)
+    p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed block (default 0)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("bench", help="time the simulator and the CQ2L update (PennyLane side by side if installed)")
+    p.add_argument("--envs", nargs="+", default=["CartPole-v0", "Acrobot-v1"], choices=sorted(ENVS),
+                   help="environments whose circuits to time (default CartPole-v0 Acrobot-v1)")
+    p.add_argument("--no-pennylane", action="store_true", help="skip the PennyLane baseline")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.add_argument("--memory-calls", type=int, default=100_000, help="inferences for the memory check (0: skip)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the full pipeline over DDS: bundled bag -> trainer -> policy -> gym bridge")
+    p.add_argument("--updates", type=int, default=None, help="training updates (default from config)")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
+    p.add_argument("--workdir", default=None, help="folder for checkpoints and logs (default a temp folder)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``cq2l`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as err:
+        print(f"cq2l {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"cq2l {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        os._exit(1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

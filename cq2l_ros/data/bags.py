@@ -1,0 +1,274 @@
+"""rosbag2 files of transitions, through the pure-Python ``rosbags`` library.
+
+Bags hold ``std_msgs/msg/Float32MultiArray`` messages on ``/cq2l/transitions`` (CDR, MCAP by
+default, sqlite3 on request), exactly what the trainer node subscribes to, so ``ros2 bag
+play`` of such a bag feeds it. A bag is a directory with ``metadata.yaml`` (rosbag2 v9);
+a single ``.mcap`` / ``.db3`` file without metadata is read too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cq2l_ros.data.codec import (
+    CodecError,
+    check_layout,
+    check_rows,
+    infer_obs_dim,
+    parse_float32_multiarray_cdr,
+    serialize_float32_multiarray_cdr,
+)
+from cq2l_ros.data.dataset import Transitions, row_width
+
+TOPIC = "/cq2l/transitions"
+MSGTYPE = "std_msgs/msg/Float32MultiArray"
+STORAGES = ("mcap", "sqlite3")
+#: custom_data key under which the package stores its JSON metadata (env id, seeds, ...).
+METADATA_KEY = "cq2l_ros"
+
+
+class BagError(ValueError):
+    """A bag that cannot be used; the message names the file and the problem."""
+
+
+@dataclass
+class BagContents:
+    """Transitions of one bag plus what the bag says about itself."""
+
+    transitions: Transitions
+    metadata: dict[str, Any] = field(default_factory=dict)
+    messages: int = 0
+    storage: str = ""
+
+
+def reliable_qos(depth: int = 1000):
+    """The QoS recorded for the transitions topic: reliable, volatile, keep-last ``depth``."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    never = QosTime(0x7FFFFFFF, 0xFFFFFFFF)
+    return Qos(
+        QosHistory.KEEP_LAST, depth, QosReliability.RELIABLE, QosDurability.VOLATILE,
+        never, never, QosLiveliness.AUTOMATIC, never, False,
+    )
+
+
+class BagWriter:
+    """Streams transition messages into a new rosbag2 bag (a context manager).
+
+    The bag is written under a temporary name and renamed into place on a clean close, so
+    an interrupted write never leaves a bag that looks complete.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        storage: str = "mcap",
+        metadata: dict[str, Any] | None = None,
+        qos: Any = None,
+    ) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        if storage not in STORAGES:
+            raise BagError(f"{path}: storage must be one of {STORAGES}, got {storage!r}")
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagError(f"{self.path}: exists already, not overwriting")
+        # rosbags names the storage file after the bag folder, so the partial bag is a
+        # folder of the final name inside a hidden staging folder.
+        self._staging = self.path.with_name(f".{self.path.name}.partial")
+        if self._staging.exists():
+            shutil.rmtree(self._staging)
+        self._staging.mkdir(parents=True)
+        self._tmp = self._staging / self.path.name
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self._writer = Writer(self._tmp, version=9, storage_plugin=plugin)
+        self._writer.set_custom_data(METADATA_KEY, json.dumps(metadata or {}, sort_keys=True))
+        self._writer.open()
+        typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._conn = self._writer.add_connection(
+            TOPIC, MSGTYPE, typestore=typestore, offered_qos_profiles=[qos or reliable_qos()]
+        )
+        self._time_ns = 0
+        self.messages = 0
+        self.rows = 0
+
+    def write_rows(self, rows: np.ndarray, timestamp_ns: int | None = None) -> None:
+        """One message holding ``rows`` (N >= 1)."""
+        rows = np.atleast_2d(rows)
+        self._time_ns = timestamp_ns if timestamp_ns is not None else self._time_ns + 1_000_000
+        self._writer.write(self._conn, self._time_ns, serialize_float32_multiarray_cdr(rows))
+        self.messages += 1
+        self.rows += rows.shape[0]
+
+    def write(self, transitions: Transitions, rows_per_message: int = 1) -> None:
+        """All ``transitions``, ``rows_per_message`` per message."""
+        rows = transitions.to_rows()
+        for start in range(0, rows.shape[0], rows_per_message):
+            self.write_rows(rows[start : start + rows_per_message])
+
+    def close(self) -> Path:
+        """Finish the bag and move it into place."""
+        self._writer.close()
+        os.replace(self._tmp, self.path)
+        self._staging.rmdir()
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial bag."""
+        try:
+            self._writer.close()
+        except Exception:  # noqa: BLE001 - the bag is being thrown away
+            pass
+        shutil.rmtree(self._staging, ignore_errors=True)
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_bag(
+    path: str | os.PathLike,
+    transitions: Transitions,
+    storage: str = "mcap",
+    metadata: dict[str, Any] | None = None,
+    rows_per_message: int = 1,
+) -> Path:
+    """Write ``transitions`` as a new bag; returns its path."""
+    with BagWriter(path, storage, metadata) as writer:
+        writer.write(transitions, rows_per_message)
+    return Path(path)
+
+
+def _open_storage(path: Path):
+    """(reader, storage name, custom metadata) for a bag directory or a single storage file."""
+    from rosbags.rosbag2 import Reader
+
+    if not path.is_dir() and path.suffix not in (".mcap", ".db3"):
+        raise BagError(f"{path}: not a rosbag2 directory, .mcap or .db3 file")
+    reader = Reader(path)
+    reader.open()
+    custom = reader.storage.metadata.custom or {}
+    files = [path] if not path.is_dir() else list(path.iterdir())
+    storage = "mcap" if any(f.suffix == ".mcap" for f in files) else "sqlite3"
+    return reader, storage, custom
+
+
+def iter_bag_messages(path: str | os.PathLike) -> Iterator[tuple[int, bytes]]:
+    """``(timestamp_ns, cdr bytes)`` of each transitions message, in order."""
+    contents_reader, _, _ = _open_checked(Path(path))
+    reader, conns = contents_reader
+    try:
+        for _, timestamp, raw in reader.messages(conns):
+            yield timestamp, raw
+    finally:
+        reader.close()
+
+
+def _open_checked(path: Path):
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    try:
+        reader, storage, custom = _open_storage(path)
+    except BagError:
+        raise
+    except Exception as err:  # rosbags raises several error types for damaged files
+        raise BagError(f"{path}: cannot open as a rosbag2 bag (truncated or corrupt?): {err}") from None
+    conns = [c for c in reader.connections if c.topic == TOPIC]
+    if not conns:
+        topics = sorted({c.topic for c in reader.connections})
+        reader.close()
+        raise BagError(f"{path}: no topic {TOPIC} in the bag (topics: {topics or 'none'})")
+    wrong = [c.msgtype for c in conns if c.msgtype != MSGTYPE]
+    if wrong:
+        reader.close()
+        raise BagError(f"{path}: topic {TOPIC} has type {wrong[0]}, expected {MSGTYPE}")
+    return (reader, conns), storage, custom
+
+
+def read_bag(
+    path: str | os.PathLike,
+    obs_dim: int | None = None,
+    n_actions: int | None = None,
+) -> BagContents:
+    """Load every transition of a bag; ``BagError`` naming the file and the problem.
+
+    ``obs_dim`` (and ``n_actions``) check the data against an environment; without them the
+    observation length is taken from the bag's metadata or the first message's width.
+    """
+    path = Path(path)
+    (reader, conns), storage, custom = _open_checked(path)
+    metadata: dict[str, Any] = {}
+    if METADATA_KEY in custom:
+        try:
+            metadata = json.loads(custom[METADATA_KEY])
+        except ValueError:
+            metadata = {}
+    if obs_dim is None and isinstance(metadata.get("obs_dim"), int):
+        obs_dim = metadata["obs_dim"]
+    chunks: list[bytes] = []
+    messages = 0
+    # Fast path: messages whose header (layout bytes) equals the previous one's need no parse.
+    header, header_len, body_len, little = b"", -1, -1, True
+    try:
+        for _, _, raw in reader.messages(conns):
+            messages += 1
+            if len(raw) == header_len + body_len and raw[:header_len] == header:
+                chunks.append(raw[header_len:])
+                continue
+            dims, offset, data = parse_float32_multiarray_cdr(raw)
+            if obs_dim is None:
+                if len(dims) != 2:
+                    raise CodecError("layout must have 2 dimensions (transition, field)")
+                obs_dim = infer_obs_dim(dims[1][1])
+            check_layout(dims, offset, len(data), obs_dim)
+            if chunks and (raw[1] == 1) != little:
+                raise CodecError("messages mix big- and little-endian CDR")
+            little = raw[1] == 1
+            header_len = len(raw) - 4 * len(data)
+            header, body_len = bytes(raw[:header_len]), 4 * len(data)
+            chunks.append(raw[header_len:])
+    except CodecError as err:
+        raise BagError(f"{path}: message {messages}: {err}") from None
+    except Exception as err:  # truncated chunk, bad compression, ...
+        raise BagError(f"{path}: unreadable after {messages} messages (truncated or corrupt?): {err}") from None
+    finally:
+        reader.close()
+    if not chunks:
+        raise BagError(f"{path}: topic {TOPIC} holds no messages")
+    values = np.frombuffer(b"".join(chunks), dtype="<f4" if little else ">f4")
+    rows = values.astype(np.float64).reshape(-1, row_width(obs_dim))
+    try:
+        check_rows(rows, obs_dim, n_actions)
+    except CodecError as err:
+        raise BagError(f"{path}: {err}") from None
+    return BagContents(Transitions.from_rows(rows, obs_dim), metadata, messages, storage)
+
+
+def read_bags(paths: list[str | os.PathLike], obs_dim: int | None = None, n_actions: int | None = None) -> BagContents:
+    """All transitions of several bags, in the order given (metadata of the first)."""
+    if not paths:
+        raise BagError("no bag given")
+    parts = [read_bag(p, obs_dim, n_actions) for p in paths]
+    dims = {p.transitions.obs_dim for p in parts}
+    if len(dims) > 1:
+        raise BagError(f"bags disagree on the observation length: {sorted(dims)}")
+    return BagContents(
+        Transitions.concatenate([p.transitions for p in parts]),
+        parts[0].metadata,
+        sum(p.messages for p in parts),
+        parts[0].storage,
+    )

@@ -1,0 +1,261 @@
+"""CQ2L and its ablations and baselines: one update loop, each learner a configuration of it.
+
+The update (paper Eq. 8-10), for the network X being updated with the other network Y:
+
+    y     = r + gamma * (1 - terminated) * Q_Y(s', argmax_a Q_X(s', a))     (double Q)
+    loss  = Huber(Q_X(s, a) - y) + alpha * (logsumexp_a Q_X(s, a) - Q_X(s, a))
+
+With ``double_q`` the parameter sets A and B take turns as X (A on even steps, B on odd);
+without it there is one online network and a target network copied every
+``target_update_interval`` updates, and the target is ``max_a Q_target(s', a)``. Time-limit
+truncation still bootstraps: only ``terminated`` stops it. Adam with per-group learning rates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from cq2l_ros.checkpoint import Checkpoint
+from cq2l_ros.data.dataset import Transitions
+from cq2l_ros.optim import Adam
+from cq2l_ros.qfunctions import MLPQ, QFunction, build_qfunction, make_qfunction
+
+
+def default_learning_rates() -> dict[str, float]:
+    """The paper's rates: lambda (input scaling) 0.001, phi (variational) 0.001, nu (output) 0.1."""
+    return {"lam": 0.001, "phi": 0.001, "nu": 0.1, "weights": 0.001}
+
+
+@dataclass
+class LearnerConfig:
+    """Every hyperparameter of the update loop (defaults: CQ2L as in the paper)."""
+
+    env_id: str = "CartPole-v0"
+    qfunction: str = "quantum"  # quantum | single_qubit | mlp
+    n_layers: int | None = None  # None: the environment table's (5)
+    encoding: str = "linear"  # linear | arctan (Eq. 5)
+    double_q: bool = True
+    alpha: float = 1.0  # conservative penalty weight; 0 disables it
+    gamma: float = 0.99
+    batch_size: int = 16
+    huber_delta: float = 1.0
+    target_update_interval: int = 100  # only without double_q
+    mlp_hidden: tuple[int, ...] = (5, 5)  # only for qfunction="mlp"
+    learning_rates: dict[str, float] = field(default_factory=default_learning_rates)
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, obj: dict[str, Any]) -> LearnerConfig:
+        """Inverse of ``to_dict``; unknown keys are an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(obj) - known
+        if unknown:
+            raise ValueError(f"unknown learner settings: {sorted(unknown)}")
+        obj = dict(obj)
+        if "mlp_hidden" in obj:
+            obj["mlp_hidden"] = tuple(obj["mlp_hidden"])
+        return cls(**obj)
+
+
+#: The learners of the paper's comparisons, as overrides of ``LearnerConfig``.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cq2l": {},
+    "cq2l_d": {"double_q": False},  # CQ2L/D: no double Q (online + target network)
+    "cq2l_c": {"alpha": 0.0},  # CQ2L/C: no conservative penalty
+    "vqdqn": {"double_q": False, "alpha": 0.0},  # offline VQ-DQN: neither
+    "cql_mlp": {"qfunction": "mlp"},  # classical CQL, 4-5-5-2 MLP on CartPole
+    "cq2l_single": {"qfunction": "single_qubit"},  # single-qubit CQ2L
+}
+
+
+def make_config(learner: str = "cq2l", **overrides: Any) -> LearnerConfig:
+    """The config of a preset with ``overrides`` (``None`` values are ignored)."""
+    if learner not in PRESETS:
+        raise ValueError(f"unknown learner {learner!r}; known: {', '.join(PRESETS)}")
+    settings = {**PRESETS[learner], **{k: v for k, v in overrides.items() if v is not None}}
+    return replace(LearnerConfig(), **settings)
+
+
+def huber_grad(td: np.ndarray, delta: float) -> np.ndarray:
+    """D Huber / d td."""
+    return np.clip(td, -delta, delta)
+
+
+def huber(td: np.ndarray, delta: float) -> np.ndarray:
+    """Huber loss of the TD errors."""
+    a = np.abs(td)
+    return np.where(a <= delta, 0.5 * td**2, delta * (a - 0.5 * delta))
+
+
+def logsumexp(q: np.ndarray) -> np.ndarray:
+    """Row-wise log-sum-exp."""
+    m = q.max(axis=1, keepdims=True)
+    return (m + np.log(np.exp(q - m).sum(axis=1, keepdims=True)))[:, 0]
+
+
+def cq2l_loss_and_grad(
+    q_s: np.ndarray,
+    actions: np.ndarray,
+    targets: np.ndarray,
+    alpha: float,
+    huber_delta: float = 1.0,
+) -> tuple[float, float, np.ndarray]:
+    """Mean TD (Huber) loss, mean conservative gap and dL/dQ for the whole loss (Eq. 10)."""
+    batch = q_s.shape[0]
+    rows = np.arange(batch)
+    q_taken = q_s[rows, actions]
+    td = q_taken - targets
+    lse = logsumexp(q_s)
+    gap = lse - q_taken
+    dq = np.zeros_like(q_s)
+    dq[rows, actions] = huber_grad(td, huber_delta) / batch
+    if alpha:
+        softmax = np.exp(q_s - lse[:, None])
+        dq += alpha * softmax / batch
+        dq[rows, actions] -= alpha / batch
+    return float(np.mean(huber(td, huber_delta))), float(np.mean(gap)), dq
+
+
+@dataclass
+class UpdateStats:
+    """What one update reports."""
+
+    td_loss: float
+    conservative_gap: float
+    mean_q: float
+
+
+class Learner:
+    """The update loop. Networks "A" and "B" with ``double_q``, else "online" and "target"."""
+
+    def __init__(self, config: LearnerConfig, networks: dict[str, QFunction] | None = None) -> None:
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        if networks is None:
+            seeds = np.random.SeedSequence(config.seed).generate_state(2)
+            first, second = (self._new_qfunction(int(s)) for s in seeds)
+            if config.double_q:
+                networks = {"A": first, "B": second}
+            else:
+                networks = {"online": first, "target": first.copy()}
+        self.networks = networks
+        trained = ["A", "B"] if config.double_q else ["online"]
+        self.optimizers = {name: Adam(networks[name], config.learning_rates) for name in trained}
+        self.updates = 0
+
+    def _new_qfunction(self, seed: int) -> QFunction:
+        cfg = self.config
+        if cfg.qfunction == "mlp":
+            return MLPQ.for_env(cfg.env_id, hidden=cfg.mlp_hidden, seed=seed)
+        return make_qfunction(cfg.qfunction, cfg.env_id, seed, cfg.n_layers, cfg.encoding)
+
+    @property
+    def policy_names(self) -> list[str]:
+        """The networks whose mean Q-values the greedy policy uses."""
+        return ["A", "B"] if self.config.double_q else ["online"]
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's Q-values (mean over ``policy_names``)."""
+        values = [self.networks[n].q_values(obs) for n in self.policy_names]
+        return values[0] if len(values) == 1 else np.mean(values, axis=0)
+
+    def act(self, obs: np.ndarray) -> int:
+        """Greedy action for one observation."""
+        return int(np.argmax(self.q_values(obs)))
+
+    def update(self, batch: Transitions) -> UpdateStats:
+        """One gradient step on ``batch``."""
+        cfg = self.config
+        batch_size = len(batch)
+        if cfg.double_q:
+            x_name, y_name = ("A", "B") if self.updates % 2 == 0 else ("B", "A")
+            x, y = self.networks[x_name], self.networks[y_name]
+            # One pass of X over s and s' together (one sweep costs less than two).
+            q_both, cache = x.forward(np.concatenate([batch.obs, batch.next_obs]), keep=True)
+            q_s, q_next_x = q_both[:batch_size], q_both[batch_size:]
+            q_next_y = y.forward(batch.next_obs)[0]
+            best = np.argmax(q_next_x, axis=1)
+            next_value = q_next_y[np.arange(batch_size), best]
+        else:
+            x_name = "online"
+            x = self.networks["online"]
+            q_s, cache = x.forward(batch.obs, keep=True)
+            next_value = self.networks["target"].forward(batch.next_obs)[0].max(axis=1)
+        targets = batch.rewards + cfg.gamma * (1.0 - batch.terminated) * next_value
+        td_loss, gap, dq = cq2l_loss_and_grad(q_s, batch.actions, targets, cfg.alpha, cfg.huber_delta)
+        if cfg.double_q:  # no gradient flows through the s' half of the joint pass
+            dq = np.concatenate([dq, np.zeros_like(dq)])
+        self.optimizers[x_name].step(x.backward(cache, dq))
+        self.updates += 1
+        if not cfg.double_q and self.updates % cfg.target_update_interval == 0:
+            self.networks["target"].set_params(self.networks["online"].params)
+        return UpdateStats(td_loss, gap, float(np.mean(q_s)))
+
+    # ---- checkpoints -------------------------------------------------------------------
+
+    def checkpoint(self, metadata: dict[str, Any] | None = None, include_training_state: bool = True) -> Checkpoint:
+        """The learner as a checkpoint (optimiser state and rng included for resuming)."""
+        any_net = next(iter(self.networks.values()))
+        state = None
+        if include_training_state:
+            state = {
+                "config": self.config.to_dict(),
+                "updates": self.updates,
+                "optimizers": {name: opt.state() for name, opt in self.optimizers.items()},
+                "rng": _jsonable_rng_state(self.rng),
+            }
+        meta = {"env_id": self.config.env_id, "updates": self.updates, "learner_config": self.config.to_dict()}
+        meta.update(metadata or {})
+        return Checkpoint(
+            architecture=any_net.architecture(),
+            networks={name: {k: v.copy() for k, v in q.params.items()} for name, q in self.networks.items()},
+            policy=self.policy_names,
+            metadata=meta,
+            training_state=state,
+        )
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: Checkpoint) -> Learner:
+        """Resume a learner saved by ``checkpoint()`` (exactly: parameters, Adam, rng, step)."""
+        state = checkpoint.training_state
+        if not state or "config" not in state:
+            raise ValueError("checkpoint has no training state to resume from")
+        config = LearnerConfig.from_dict(state["config"])
+        networks = {name: build_qfunction(checkpoint.architecture, params) for name, params in checkpoint.networks.items()}
+        expected = {"A", "B"} if config.double_q else {"online", "target"}
+        if set(networks) != expected:
+            raise ValueError(f"checkpoint networks {sorted(networks)} do not fit the learner ({sorted(expected)})")
+        learner = cls(config, networks)
+        for name, opt in learner.optimizers.items():
+            opt.load_state(state["optimizers"][name])
+        learner.updates = int(state["updates"])
+        learner.rng.bit_generator.state = _restore_rng_state(state["rng"])
+        return learner
+
+
+def _jsonable_rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    # PCG64 state holds 128-bit integers; strings keep them exact in any JSON reader.
+    state = rng.bit_generator.state
+    return {
+        "bit_generator": state["bit_generator"],
+        "state": str(state["state"]["state"]),
+        "inc": str(state["state"]["inc"]),
+        "has_uint32": int(state["has_uint32"]),
+        "uinteger": int(state["uinteger"]),
+    }
+
+
+def _restore_rng_state(obj: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "bit_generator": obj["bit_generator"],
+        "state": {"state": int(obj["state"]), "inc": int(obj["inc"])},
+        "has_uint32": int(obj["has_uint32"]),
+        "uinteger": int(obj["uinteger"]),
+    }

@@ -1,0 +1,340 @@
+"""Q-functions with one interface: quantum (paper ansatz), single-qubit, classical MLP.
+
+Every Q-function maps a batch of observations ``(B, D)`` to Q-values ``(B, A)``, keeps its
+trainable parameters as named float64 arrays in ``params``, and gives exact gradients of a
+loss from ``dL/dQ`` via ``forward(obs, keep=True)`` followed by ``backward(cache, dq)``.
+``architecture()`` plus ``params`` is everything a checkpoint needs to rebuild it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from cq2l_ros.envs import env_spec
+from cq2l_ros.quantum import FINAL_GATES, LAYER_GATES, ReuploadingCircuit, SingleQubitCircuit
+from cq2l_ros.quantum.single_qubit import READOUTS
+
+ENCODINGS = ("linear", "arctan")
+
+
+class QFunction(ABC):
+    """Common interface of all Q-functions."""
+
+    kind: str = ""
+    obs_dim: int
+    n_actions: int
+    params: dict[str, np.ndarray]
+
+    @abstractmethod
+    def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
+        """Q-values ``(B, A)`` and, with ``keep``, a cache for ``backward``."""
+
+    @abstractmethod
+    def backward(self, cache: Any, dq: np.ndarray, wrt_inputs: bool = False) -> dict[str, np.ndarray]:
+        """Gradients of ``sum(dq * Q)`` for every parameter (and ``"obs"`` if ``wrt_inputs``)."""
+
+    @abstractmethod
+    def architecture(self) -> dict[str, Any]:
+        """A JSON-ready description of everything but the parameter values."""
+
+    @abstractmethod
+    def lr_group(self, name: str) -> str:
+        """The learning-rate group of parameter ``name``."""
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Q-values of a batch ``(B, D)`` or of one observation ``(D,)`` (then ``(A,)``)."""
+        obs = np.asarray(obs, dtype=float)
+        if obs.ndim == 1:
+            return self.forward(obs[None])[0][0]
+        return self.forward(obs)[0]
+
+    @property
+    def num_parameters(self) -> int:
+        """Total number of trainable scalars."""
+        return int(sum(p.size for p in self.params.values()))
+
+    def copy(self) -> QFunction:
+        """An independent Q-function with the same architecture and parameter values."""
+        return build_qfunction(self.architecture(), {k: v.copy() for k, v in self.params.items()})
+
+    def set_params(self, params: dict[str, np.ndarray]) -> None:
+        """Replace the parameter values (names and shapes must match)."""
+        for name, value in params.items():
+            if name not in self.params or self.params[name].shape != np.shape(value):
+                raise ValueError(f"parameter {name!r} does not fit this {self.kind} Q-function")
+        for name, value in params.items():
+            self.params[name] = np.array(value, dtype=float)
+
+    def _check_obs(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=float)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"observations must have shape (B, {self.obs_dim}), got {obs.shape}")
+        return obs
+
+
+class QuantumQ(QFunction):
+    """The paper's ansatz: Q(s, a) = <O_a> * nu_a with RX(lam * s) re-uploading.
+
+    Parameters: ``lam`` (L, n) input scaling, ``phi`` (L+1, n, 3) variational angles of
+    RX, RY, RZ, ``nu`` (A,) output scaling. Initialisation: phi ~ U[0, pi) from ``seed``,
+    lam = 1, nu = 1. With ``encoding="arctan"`` the encoding angle is arctan(lam * s).
+    """
+
+    kind = "quantum"
+
+    def __init__(
+        self,
+        n_qubits: int,
+        n_layers: int,
+        observables: list[list[int]],
+        encoding: str = "linear",
+        seed: int = 0,
+    ) -> None:
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+        self.circuit = ReuploadingCircuit(n_qubits, n_layers, observables)
+        self.encoding = encoding
+        self.obs_dim = n_qubits
+        self.n_actions = len(observables)
+        rng = np.random.default_rng(seed)
+        self.params = {
+            "lam": np.ones((n_layers, n_qubits)),
+            "phi": rng.uniform(0.0, np.pi, size=(n_layers + 1, n_qubits, 3)),
+            "nu": np.ones(self.n_actions),
+        }
+
+    @classmethod
+    def for_env(cls, env_id: str, n_layers: int | None = None, **kwargs: Any) -> QuantumQ:
+        """The paper's circuit for ``env_id`` (qubits and observables from ``envs``)."""
+        spec = env_spec(env_id)
+        layers = spec.n_layers if n_layers is None else n_layers
+        return cls(spec.n_qubits, layers, [list(o) for o in spec.observables], **kwargs)
+
+    def _angles(self, obs: np.ndarray) -> np.ndarray:
+        scaled = self.params["lam"][None] * obs[:, None, :]  # (B, L, n)
+        return np.arctan(scaled) if self.encoding == "arctan" else scaled
+
+    def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
+        obs = self._check_obs(obs)
+        expectations, cache = self.circuit.forward(self.params["phi"], self._angles(obs), keep)
+        q = expectations * self.params["nu"]
+        return q, ((obs, expectations, cache) if keep else None)
+
+    def backward(self, cache: Any, dq: np.ndarray, wrt_inputs: bool = False) -> dict[str, np.ndarray]:
+        obs, expectations, circuit_cache = cache
+        nu = self.params["nu"]
+        d_var, d_enc = self.circuit.backward(circuit_cache, dq * nu)
+        lam = self.params["lam"]
+        if self.encoding == "arctan":
+            scaled = lam[None] * obs[:, None, :]
+            d_enc = d_enc / (1.0 + scaled**2)
+        grads = {
+            "lam": np.einsum("bln,bn->ln", d_enc, obs),
+            "phi": d_var,
+            "nu": np.sum(dq * expectations, axis=0),
+        }
+        if wrt_inputs:
+            grads["obs"] = np.einsum("bln,ln->bn", d_enc, lam)
+        return grads
+
+    def architecture(self) -> dict[str, Any]:
+        c = self.circuit
+        return {
+            "kind": self.kind,
+            "n_qubits": c.n_qubits,
+            "n_layers": c.n_layers,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "observables": [list(o) for o in c.observables],
+            "encoding": self.encoding,
+            "layer_gates": list(LAYER_GATES),
+            "final_gates": list(FINAL_GATES),
+            "entangler": "CZ ring: (q, q+1 mod n); one CZ for 2 qubits; none for 1",
+            "readout": "Q[a] = nu[a] * <prod_{q in observables[a]} Z_q>",
+            "qubit_order": "qubit 0 is the most significant bit",
+        }
+
+    def lr_group(self, name: str) -> str:
+        return name
+
+
+class SingleQubitQ(QFunction):
+    """A single-qubit re-uploading circuit (after Hsiao et al. 2022).
+
+    For each layer l and each input feature d, in order: RY(phi[l,d,0]), RZ(phi[l,d,1]),
+    then RX(lam[l,d] * s_d); after the layers a final RY(phi_out[0]) RZ(phi_out[1]).
+    Q(s, a) = nu_a * <P_a> with P = (Z, X, Y)[a], so at most three actions.
+    Initialisation: phi ~ U[0, pi) from ``seed``, lam = 1, nu = 1.
+    """
+
+    kind = "single_qubit"
+
+    def __init__(self, obs_dim: int, n_actions: int, n_layers: int = 5, seed: int = 0) -> None:
+        if n_layers < 1:
+            raise ValueError(f"n_layers must be >= 1, got {n_layers}")
+        self.obs_dim, self.n_actions, self.n_layers = obs_dim, n_actions, n_layers
+        axes = ["Y", "Z", "X"] * (n_layers * obs_dim) + ["Y", "Z"]
+        self.circuit = SingleQubitCircuit(axes, n_actions)
+        rng = np.random.default_rng(seed)
+        self.params = {
+            "lam": np.ones((n_layers, obs_dim)),
+            "phi": rng.uniform(0.0, np.pi, size=(n_layers, obs_dim, 2)),
+            "phi_out": rng.uniform(0.0, np.pi, size=2),
+            "nu": np.ones(n_actions),
+        }
+
+    @classmethod
+    def for_env(cls, env_id: str, n_layers: int | None = None, **kwargs: Any) -> SingleQubitQ:
+        """The single-qubit circuit sized for ``env_id``."""
+        spec = env_spec(env_id)
+        layers = spec.n_layers if n_layers is None else n_layers
+        return cls(spec.obs_dim, spec.n_actions, layers, **kwargs)
+
+    def _angles(self, obs: np.ndarray) -> np.ndarray:
+        batch = obs.shape[0]
+        enc = self.params["lam"][None] * obs[:, None, :]  # (B, L, D)
+        phi = np.broadcast_to(self.params["phi"][None], (batch,) + self.params["phi"].shape)
+        body = np.concatenate([phi, enc[..., None]], axis=-1).reshape(batch, -1)
+        tail = np.broadcast_to(self.params["phi_out"][None], (batch, 2))
+        return np.concatenate([body, tail], axis=1)
+
+    def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
+        obs = self._check_obs(obs)
+        expectations, cache = self.circuit.forward(self._angles(obs), keep)
+        q = expectations * self.params["nu"]
+        return q, ((obs, expectations, cache) if keep else None)
+
+    def backward(self, cache: Any, dq: np.ndarray, wrt_inputs: bool = False) -> dict[str, np.ndarray]:
+        obs, expectations, circuit_cache = cache
+        d_angles = self.circuit.backward(circuit_cache, dq * self.params["nu"])
+        batch = obs.shape[0]
+        body = d_angles[:, :-2].reshape(batch, self.n_layers, self.obs_dim, 3)
+        grads = {
+            "lam": np.einsum("bld,bd->ld", body[..., 2], obs),
+            "phi": body[..., :2].sum(axis=0),
+            "phi_out": d_angles[:, -2:].sum(axis=0),
+            "nu": np.sum(dq * expectations, axis=0),
+        }
+        if wrt_inputs:
+            grads["obs"] = np.einsum("bld,ld->bd", body[..., 2], self.params["lam"])
+        return grads
+
+    def architecture(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "n_qubits": 1,
+            "n_layers": self.n_layers,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "layer_gates": ["RY", "RZ", "ENC_RX"],
+            "final_gates": ["RY", "RZ"],
+            "readouts": list(READOUTS[: self.n_actions]),
+            "readout": "Q[a] = nu[a] * <readouts[a]>",
+        }
+
+    def lr_group(self, name: str) -> str:
+        return "phi" if name == "phi_out" else name
+
+
+class MLPQ(QFunction):
+    """A classical ReLU MLP; ``MLPQ(4, 2, (5, 5))`` is the paper's 67-parameter 4-5-5-2 net.
+
+    Initialisation as torch.nn.Linear: weights and biases ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+    """
+
+    kind = "mlp"
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (5, 5), seed: int = 0) -> None:
+        self.obs_dim, self.n_actions, self.hidden = obs_dim, n_actions, tuple(int(h) for h in hidden)
+        sizes = (obs_dim,) + self.hidden + (n_actions,)
+        rng = np.random.default_rng(seed)
+        self.params = {}
+        for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            bound = 1.0 / np.sqrt(fan_in)
+            self.params[f"W{i}"] = rng.uniform(-bound, bound, size=(fan_in, fan_out))
+            self.params[f"b{i}"] = rng.uniform(-bound, bound, size=fan_out)
+
+    @classmethod
+    def for_env(cls, env_id: str, hidden: tuple[int, ...] = (5, 5), **kwargs: Any) -> MLPQ:
+        """An MLP sized for ``env_id``."""
+        spec = env_spec(env_id)
+        return cls(spec.obs_dim, spec.n_actions, hidden, **kwargs)
+
+    @property
+    def n_linear(self) -> int:
+        """Number of affine layers."""
+        return len(self.hidden) + 1
+
+    def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
+        x = self._check_obs(obs)
+        inputs = []
+        for i in range(self.n_linear):
+            inputs.append(x)
+            x = x @ self.params[f"W{i}"] + self.params[f"b{i}"]
+            if i < self.n_linear - 1:
+                x = np.maximum(x, 0.0)
+        return x, (inputs if keep else None)
+
+    def backward(self, cache: Any, dq: np.ndarray, wrt_inputs: bool = False) -> dict[str, np.ndarray]:
+        grads: dict[str, np.ndarray] = {}
+        delta = dq
+        for i in range(self.n_linear - 1, -1, -1):
+            x = cache[i]
+            grads[f"W{i}"] = x.T @ delta
+            grads[f"b{i}"] = delta.sum(axis=0)
+            delta = delta @ self.params[f"W{i}"].T
+            if i > 0:
+                delta = delta * (x > 0)
+        if wrt_inputs:
+            grads["obs"] = delta
+        return grads
+
+    def architecture(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "hidden": list(self.hidden),
+            "activation": "relu",
+        }
+
+    def lr_group(self, name: str) -> str:
+        return "weights"
+
+
+def build_qfunction(architecture: dict[str, Any], params: dict[str, np.ndarray] | None = None) -> QFunction:
+    """Rebuild a Q-function from ``architecture()`` (and set ``params`` if given)."""
+    kind = architecture.get("kind")
+    if kind == "quantum":
+        q: QFunction = QuantumQ(
+            int(architecture["n_qubits"]),
+            int(architecture["n_layers"]),
+            [list(map(int, o)) for o in architecture["observables"]],
+            encoding=str(architecture.get("encoding", "linear")),
+        )
+    elif kind == "single_qubit":
+        q = SingleQubitQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), int(architecture["n_layers"]))
+    elif kind == "mlp":
+        q = MLPQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), tuple(architecture["hidden"]))
+    else:
+        raise ValueError(f"unknown Q-function kind {kind!r}; known: quantum, single_qubit, mlp")
+    if params is not None:
+        missing = set(q.params) - set(params)
+        if missing:
+            raise ValueError(f"parameters missing for a {kind} Q-function: {sorted(missing)}")
+        q.set_params({k: params[k] for k in q.params})
+    return q
+
+
+def make_qfunction(kind: str, env_id: str, seed: int = 0, n_layers: int | None = None, encoding: str = "linear") -> QFunction:
+    """A fresh Q-function of ``kind`` ("quantum", "single_qubit", "mlp") for ``env_id``."""
+    if kind == "quantum":
+        return QuantumQ.for_env(env_id, n_layers, encoding=encoding, seed=seed)
+    if kind == "single_qubit":
+        return SingleQubitQ.for_env(env_id, n_layers, seed=seed)
+    if kind == "mlp":
+        return MLPQ.for_env(env_id, seed=seed)
+    raise ValueError(f"unknown Q-function kind {kind!r}; known: quantum, single_qubit, mlp")

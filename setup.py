@@ -1,0 +1,35 @@
+"""ament_python package setup for cq2l_ros (also installable with pip into a venv)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "cq2l_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
+    package_data={PACKAGE: ["data/bags/*/*", "data/bags/*/*.*"]},
+    include_package_data=True,
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.py")),
+    ],
+    python_requires=">=3.10",
+    install_requires=["setuptools", "numpy>=1.24", "gymnasium>=1.0", "rosbags>=0.10"],
+    extras_require={"bench": ["pennylane>=0.40"], "test": ["pytest"]},
+    zip_safe=True,
+    maintainer="cq2l_ros maintainers",
+    maintainer_email="maintainers@cq2l-ros.invalid",
+    description="Offline CQ2L (conservative quantum Q-learning) for ROS 2 Jazzy",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "cq2l = cq2l_ros.cli:main",
+        ],
+    },
+)
