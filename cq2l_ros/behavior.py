@@ -59,10 +59,10 @@ def run_online(
     obs, _ = env.reset(seed=config.seed)
     try:
         for step in range(config.steps):
-            if learner is None or rng.random() < config.epsilon:
+            if act is None or rng.random() < config.epsilon:
                 action = int(rng.integers(spec.n_actions))
             else:
-                action = learner.act(np.asarray(obs, dtype=float))
+                action = int(act(np.asarray(obs, dtype=float)))
             next_obs, reward, terminated, truncated, _ = env.step(action)
             row = log[step]
             row[:d], row[d], row[d + 1] = obs, action, reward
@@ -89,22 +89,28 @@ def collect_dataset(
     epsilon: float = 0.3,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Transitions, dict]:
-    """An offline dataset: ``policy`` "dqn" (the behaviour agent trained online) or "random".
+    """An offline dataset: ``policy`` "dqn" (the behaviour agent trained online, epsilon-greedy),
+    "random", or a scripted heuristic of ``HEURISTICS`` (epsilon-greedy over it).
 
     Returns the transitions and the metadata to store with them.
     """
-    if policy not in ("dqn", "random"):
-        raise ValueError(f"policy must be 'dqn' or 'random', got {policy!r}")
+    act = None
+    if policy in HEURISTICS:
+        heuristic_env, act = HEURISTICS[policy]
+        if heuristic_env != env_id:
+            raise ValueError(f"the {policy!r} behaviour is for {heuristic_env}, not {env_id}")
+    elif policy not in ("dqn", "random"):
+        raise ValueError(f"policy must be 'dqn', 'random' or one of {sorted(HEURISTICS)}, got {policy!r}")
     learner = Learner(behavior_learner_config(env_id, seed)) if policy == "dqn" else None
     config = OnlineConfig(steps=steps, epsilon=epsilon, seed=seed)
-    transitions = run_online(learner, env_id, config, progress)
+    transitions = run_online(learner, env_id, config, progress, act)
     returns = transitions.episode_returns()
     metadata = {
         "env_id": env_id,
         "obs_dim": env_spec(env_id).obs_dim,
         "behavior": policy,
         "steps": steps,
-        "epsilon": epsilon if policy == "dqn" else 1.0,
+        "epsilon": 1.0 if policy == "random" else epsilon,
         "seed": seed,
         "env_seed": seed,
         "episodes": int(len(returns)),

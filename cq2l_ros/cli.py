@@ -283,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="make an offline dataset bag with the behaviour agent or a random policy")
     _env_arg(p)
     p.add_argument("--steps", type=int, default=100_000, help="environment steps (default 100000)")
-    p.add_argument("--policy", choices=["dqn", "random"], default="dqn", help="behaviour policy (default dqn)")
+    p.add_argument("--policy", choices=["dqn", "random", "energy"], default="dqn",
+                   help="behaviour: dqn (trained online), random, energy (MountainCar heuristic) (default dqn)")
     p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment (default 0)")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default mcap)")

@@ -123,6 +123,18 @@ def cq2l_loss_and_grad(
     return float(np.mean(huber(td, huber_delta))), float(np.mean(gap)), dq
 
 
+def double_q_target(
+    q_next_x: np.ndarray,
+    q_next_y: np.ndarray,
+    rewards: np.ndarray,
+    terminated: np.ndarray,
+    gamma: float,
+) -> np.ndarray:
+    """``r + gamma * (1 - terminated) * Q_Y(s', argmax_a Q_X(s', a))`` (Eq. 9)."""
+    best = np.argmax(q_next_x, axis=1)
+    return rewards + gamma * (1.0 - terminated) * q_next_y[np.arange(len(best)), best]
+
+
 @dataclass
 class UpdateStats:
     """What one update reports."""
@@ -181,14 +193,13 @@ class Learner:
             q_both, cache = x.forward(np.concatenate([batch.obs, batch.next_obs]), keep=True)
             q_s, q_next_x = q_both[:batch_size], q_both[batch_size:]
             q_next_y = y.forward(batch.next_obs)[0]
-            best = np.argmax(q_next_x, axis=1)
-            next_value = q_next_y[np.arange(batch_size), best]
+            targets = double_q_target(q_next_x, q_next_y, batch.rewards, batch.terminated, cfg.gamma)
         else:
             x_name = "online"
             x = self.networks["online"]
             q_s, cache = x.forward(batch.obs, keep=True)
             next_value = self.networks["target"].forward(batch.next_obs)[0].max(axis=1)
-        targets = batch.rewards + cfg.gamma * (1.0 - batch.terminated) * next_value
+            targets = batch.rewards + cfg.gamma * (1.0 - batch.terminated) * next_value
         td_loss, gap, dq = cq2l_loss_and_grad(q_s, batch.actions, targets, cfg.alpha, cfg.huber_delta)
         if cfg.double_q:  # no gradient flows through the s' half of the joint pass
             dq = np.concatenate([dq, np.zeros_like(dq)])

@@ -1,0 +1,195 @@
+"""rosbag2 round trips in both storages and every bad-bag case."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cq2l_ros.data.bags import MSGTYPE, TOPIC, BagError, read_bag, read_bags, write_bag
+from cq2l_ros.data.codec import (
+    CodecError,
+    decode_rows,
+    layout_dims,
+    parse_float32_multiarray_cdr,
+    serialize_float32_multiarray_cdr,
+)
+from cq2l_ros.data.dataset import Transitions
+
+
+def make_transitions(n: int = 50, seed: int = 0, obs_dim: int = 4, n_actions: int = 2) -> Transitions:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, obs_dim)).astype(np.float32).astype(float)
+    done = np.zeros(n, bool)
+    done[9::10] = True
+    return Transitions(obs, rng.integers(0, n_actions, n), np.ones(n), np.roll(obs, -1, axis=0), done, np.zeros(n, bool))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("rows_per_message", [1, 7])
+def test_round_trip(tmp_path, storage, rows_per_message):
+    data = make_transitions()
+    path = write_bag(tmp_path / "bag", data, storage, {"env_id": "CartPole-v0", "seed": 5}, rows_per_message)
+    contents = read_bag(path, obs_dim=4, n_actions=2)
+    np.testing.assert_array_equal(contents.transitions.to_rows(), data.to_rows())
+    assert contents.metadata == {"env_id": "CartPole-v0", "seed": 5}
+    assert contents.storage == storage
+    assert contents.messages == -(-50 // rows_per_message)
+    single = next(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    np.testing.assert_array_equal(read_bag(single).transitions.to_rows(), data.to_rows())
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_readable_by_the_generic_rosbags_reader(tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    data = make_transitions(5)
+    path = write_bag(tmp_path / "bag", data, rows_per_message=5)
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        (conn,) = reader.connections
+        assert (conn.topic, conn.msgtype) == (TOPIC, MSGTYPE)
+        msg = reader.deserialize(next(reader.messages())[2], conn.msgtype)
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == layout_dims(5, 12)
+    np.testing.assert_array_equal(msg.data.reshape(5, 12), data.to_rows())
+
+
+def test_multiple_bags_and_subsets(tmp_path):
+    a = write_bag(tmp_path / "a", make_transitions(30, 1))
+    b = write_bag(tmp_path / "b", make_transitions(20, 2))
+    both = read_bags([a, b], 4).transitions
+    assert len(both) == 50
+    assert len(both.episode_bounds()) == 5
+    first_two = both.select_episodes(range(2))
+    assert len(first_two) == 20
+    with pytest.raises(ValueError, match="out of range"):
+        both.select_episodes([7])
+
+
+def _raw_bag(path, topic=TOPIC, msgtype=MSGTYPE, payloads=()):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection(topic, msgtype, typestore=store)
+        for i, payload in enumerate(payloads):
+            writer.write(conn, i + 1, payload)
+    return path
+
+
+def test_wrong_topic(tmp_path):
+    path = _raw_bag(tmp_path / "bag", topic="/other", payloads=[serialize_float32_multiarray_cdr(np.zeros((1, 12)))])
+    with pytest.raises(BagError, match=r"bag: no topic /cq2l/transitions in the bag \(topics: \['/other'\]\)"):
+        read_bag(path)
+
+
+def test_wrong_type(tmp_path):
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg = store.types["std_msgs/msg/String"](data="hi")
+    path = _raw_bag(tmp_path / "bag", msgtype="std_msgs/msg/String",
+                    payloads=[bytes(store.serialize_cdr(msg, "std_msgs/msg/String"))])
+    with pytest.raises(BagError, match="has type std_msgs/msg/String, expected std_msgs/msg/Float32MultiArray"):
+        read_bag(path)
+
+
+def test_width_that_does_not_fit_the_environment(tmp_path):
+    path = write_bag(tmp_path / "bag", make_transitions(10, obs_dim=6))
+    with pytest.raises(BagError, match=r"message 1: field dimension must have size and stride 12 \(obs_dim 4\), got 16"):
+        read_bag(path, obs_dim=4)
+
+
+def test_non_finite_values(tmp_path):
+    rows = make_transitions(10).to_rows()
+    rows[3, 1] = np.nan
+    path = _raw_bag(tmp_path / "bag", payloads=[serialize_float32_multiarray_cdr(rows)])
+    with pytest.raises(BagError, match="must be finite"):
+        read_bag(path)
+
+
+def test_bad_action_for_the_environment(tmp_path):
+    path = write_bag(tmp_path / "bag", make_transitions(10, n_actions=3))
+    with pytest.raises(BagError, match="actions must be < 2"):
+        read_bag(path, obs_dim=4, n_actions=2)
+
+
+def test_truncated_and_corrupt_files(tmp_path):
+    path = write_bag(tmp_path / "bag", make_transitions(500), rows_per_message=1)
+    mcap = next(path.glob("*.mcap"))
+    raw = mcap.read_bytes()
+    mcap.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(BagError, match="bag"):
+        read_bag(path)
+    mcap.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)
+    with pytest.raises(BagError, match="truncated or corrupt"):
+        read_bag(path)
+    (path / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed")
+    with pytest.raises(BagError, match="cannot open"):
+        read_bag(path)
+
+
+def test_missing_and_empty(tmp_path):
+    with pytest.raises(BagError, match="no such bag"):
+        read_bag(tmp_path / "nothing")
+    path = _raw_bag(tmp_path / "bag")
+    with pytest.raises(BagError, match="holds no messages"):
+        read_bag(path)
+
+
+def test_existing_bag_is_not_overwritten(tmp_path):
+    path = write_bag(tmp_path / "bag", make_transitions(5))
+    with pytest.raises(BagError, match="exists already"):
+        write_bag(path, make_transitions(5))
+
+
+def test_interrupted_write_leaves_no_bag(tmp_path):
+    from cq2l_ros.data.bags import BagWriter
+
+    with pytest.raises(RuntimeError):
+        with BagWriter(tmp_path / "bag") as writer:
+            writer.write(make_transitions(5))
+            raise RuntimeError("killed")
+    assert not (tmp_path / "bag").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_codec_rejects_bad_layouts():
+    rows = make_transitions(3).to_rows()
+    good = layout_dims(3, 12)
+    np.testing.assert_array_equal(decode_rows(good, 0, rows.ravel(), 4), rows)
+    cases = {
+        "labels": ([("row", 3, 36), ("field", 12, 12)], 0, rows.ravel()),
+        "2 dimensions": ([("transition", 36, 36)], 0, rows.ravel()),
+        "data has": (good, 0, rows.ravel()[:-1]),
+        "data_offset": (good, 4, rows.ravel()),
+        "stride": ([("transition", 3, 30), ("field", 12, 12)], 0, rows.ravel()),
+        "1..": ([("transition", 0, 0), ("field", 12, 12)], 0, np.zeros(0)),
+    }
+    for message, (dims, offset, data) in cases.items():
+        with pytest.raises(CodecError, match=message):
+            decode_rows(dims, offset, data, 4)
+    bad = rows.copy()
+    bad[0, 10] = 0.5
+    with pytest.raises(CodecError, match="0 or 1"):
+        decode_rows(good, 0, bad.ravel(), 4)
+    bad = rows.copy()
+    bad[0, 4] = 1.5
+    with pytest.raises(CodecError, match="integers"):
+        decode_rows(good, 0, bad.ravel(), 4)
+
+
+def test_cdr_parser_matches_rosbags_and_rejects_truncation():
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    rows = make_transitions(4).to_rows()
+    raw = serialize_float32_multiarray_cdr(rows)
+    msg = store.deserialize_cdr(raw, MSGTYPE)
+    assert bytes(store.serialize_cdr(msg, MSGTYPE)) == raw
+    dims, offset, data = parse_float32_multiarray_cdr(raw)
+    assert dims == layout_dims(4, 12) and offset == 0
+    np.testing.assert_array_equal(data, rows.ravel())
+    for cut in (2, 10, len(raw) - 3):
+        with pytest.raises(CodecError, match="truncated|header"):
+            parse_float32_multiarray_cdr(raw[:cut])

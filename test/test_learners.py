@@ -1,0 +1,149 @@
+"""The CQ2L update: loss and gradient by hand, the double-Q target, the penalty, a known Q*."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cq2l_ros.data.dataset import ReplayBuffer, Transitions
+from cq2l_ros.learners import (
+    PRESETS,
+    Learner,
+    LearnerConfig,
+    cq2l_loss_and_grad,
+    double_q_target,
+    make_config,
+)
+from cq2l_ros.qfunctions import MLPQ, QuantumQ
+
+
+def test_loss_and_gradient_by_hand():
+    q = np.array([[1.0, 2.0], [0.0, -3.0]])
+    actions = np.array([0, 1])
+    targets = np.array([0.5, -0.5])  # TD errors 0.5 (quadratic part) and -2.5 (linear part)
+    td_loss, gap, dq = cq2l_loss_and_grad(q, actions, targets, alpha=2.0, huber_delta=1.0)
+    assert td_loss == pytest.approx((0.5 * 0.5**2 + (2.5 - 0.5)) / 2)
+    lse = np.log(np.exp(1) + np.exp(2)), np.log(1 + np.exp(-3))
+    assert gap == pytest.approx(((lse[0] - 1) + (lse[1] + 3)) / 2)
+    soft0 = np.exp([1, 2]) / np.exp([1, 2]).sum()
+    soft1 = np.exp([0, -3]) / np.exp([0, -3]).sum()
+    expected = np.array([
+        [0.5 + 2 * (soft0[0] - 1), 2 * soft0[1]],
+        [2 * soft1[0], -1.0 + 2 * (soft1[1] - 1)],
+    ]) / 2
+    np.testing.assert_allclose(dq, expected, rtol=1e-12)
+    # and it is the gradient of the loss it reports
+    eps = 1e-7
+    for idx in np.ndindex(q.shape):
+        plus, minus = q.copy(), q.copy()
+        plus[idx] += eps
+        minus[idx] -= eps
+        lp = sum(cq2l_loss_and_grad(plus, actions, targets, 2.0)[:2] * np.array([1, 2]))
+        lm = sum(cq2l_loss_and_grad(minus, actions, targets, 2.0)[:2] * np.array([1, 2]))
+        assert (lp - lm) / (2 * eps) == pytest.approx(dq[idx], abs=1e-6)
+
+
+def test_double_q_target_takes_the_action_of_one_and_the_value_of_the_other():
+    q_next_x = np.array([[1.0, 3.0], [5.0, 0.0], [0.0, 9.0]])
+    q_next_y = np.array([[10.0, 20.0], [30.0, 40.0], [7.0, 8.0]])
+    rewards = np.array([1.0, 2.0, 3.0])
+    terminated = np.array([False, False, True])
+    got = double_q_target(q_next_x, q_next_y, rewards, terminated, gamma=0.5)
+    np.testing.assert_allclose(got, [1 + 0.5 * 20, 2 + 0.5 * 30, 3.0])
+
+
+def _batch(obs, actions, rewards, next_obs, terminated, truncated=None):
+    n = len(actions)
+    return Transitions(
+        np.asarray(obs, float), np.asarray(actions), np.asarray(rewards, float), np.asarray(next_obs, float),
+        np.asarray(terminated, bool), np.zeros(n, bool) if truncated is None else np.asarray(truncated, bool),
+    )
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    learner = Learner(make_config("cq2l", seed=0, gamma=0.9))
+    obs = np.zeros((2, 4))
+    next_obs = np.full((2, 4), 0.1)
+    q_next_a = learner.networks["A"].q_values(next_obs)
+    q_next_b = learner.networks["B"].q_values(next_obs)
+    expected = double_q_target(q_next_a, q_next_b, np.ones(2), np.array([True, False]), 0.9)
+    assert expected[0] == 1.0 and expected[1] != 1.0
+    # The update must use exactly this target: the TD loss it reports says so.
+    batch = _batch(obs, [0, 0], [1, 1], next_obs, [True, False], truncated=[False, True])
+    q_s = learner.networks["A"].q_values(obs)
+    want = cq2l_loss_and_grad(q_s, batch.actions, expected, learner.config.alpha)[0]
+    assert learner.update(batch).td_loss == pytest.approx(want)
+
+
+def test_a_and_b_are_updated_alternately():
+    learner = Learner(make_config("cq2l", seed=1))
+    rng = np.random.default_rng(0)
+    batch = _batch(rng.normal(size=(16, 4)), rng.integers(0, 2, 16), rng.normal(size=16),
+                   rng.normal(size=(16, 4)), np.zeros(16))
+    before = {n: learner.networks[n].params["phi"].copy() for n in "AB"}
+    learner.update(batch)
+    assert not np.array_equal(learner.networks["A"].params["phi"], before["A"])
+    np.testing.assert_array_equal(learner.networks["B"].params["phi"], before["B"])
+    learner.update(batch)
+    assert not np.array_equal(learner.networks["B"].params["phi"], before["B"])
+
+
+def _one_action_dataset(n: int, rng: np.random.Generator) -> Transitions:
+    obs = rng.normal(scale=0.3, size=(n, 4))
+    return _batch(obs, np.zeros(n, int), rng.normal(size=n), obs + 0.01, rng.random(n) < 0.1)
+
+
+def test_penalty_lowers_q_of_actions_absent_from_the_data():
+    rng = np.random.default_rng(5)
+    data = ReplayBuffer.of(_one_action_dataset(256, rng))
+    gaps = {}
+    for name in ("cq2l", "cq2l_c"):
+        learner = Learner(make_config(name, seed=2, alpha=1.0 if name == "cq2l" else None))
+        for _ in range(300):
+            learner.update(data.sample(learner.rng, 16))
+        q = learner.q_values(data.transitions().obs)
+        gaps[name] = float(np.mean(q[:, 1] - q[:, 0]))  # absent action minus data action
+    assert gaps["cq2l"] < gaps["cq2l_c"] - 0.1, gaps
+
+
+def test_learns_the_exact_q_of_a_tiny_mdp():
+    # Two states (one-hot on 2 qubits' inputs), two actions. From s1: action 0 -> reward 1,
+    # terminal; action 1 -> reward 0, terminal. From s0: either action -> s1 with reward 0.
+    # Q*(s1) = [1, 0]; Q*(s0) = [gamma, gamma] with gamma = 0.5.
+    s0, s1 = [np.pi / 2, 0.0], [0.0, np.pi / 2]
+    obs = [s1, s1, s0, s0]
+    batch = _batch(obs, [0, 1, 0, 1], [1, 0, 0, 0], [s1, s1, s1, s1], [True, True, False, False])
+    config = LearnerConfig(env_id="CartPole-v0", qfunction="quantum", alpha=0.0, gamma=0.5, batch_size=4,
+                           learning_rates={"lam": 0.02, "phi": 0.02, "nu": 0.02}, seed=3)
+    networks = {name: QuantumQ(2, 2, [[0], [1]], seed=seed) for name, seed in (("A", 1), ("B", 2))}
+    learner = Learner(config, networks)
+    for _ in range(3000):
+        learner.update(batch)
+    q = learner.q_values(np.array([s0, s1]))
+    np.testing.assert_allclose(q, [[0.5, 0.5], [1.0, 0.0]], atol=0.02)
+
+
+def test_presets_configure_the_ablations():
+    assert make_config("cq2l").double_q and make_config("cq2l").alpha == 1.0
+    assert not make_config("cq2l_d").double_q and make_config("cq2l_d").alpha == 1.0
+    assert make_config("cq2l_c").double_q and make_config("cq2l_c").alpha == 0.0
+    assert not make_config("vqdqn").double_q and make_config("vqdqn").alpha == 0.0
+    assert make_config("cql_mlp").qfunction == "mlp"
+    assert make_config("cq2l_single").qfunction == "single_qubit"
+    assert set(PRESETS) == {"cq2l", "cq2l_d", "cq2l_c", "vqdqn", "cql_mlp", "cq2l_single"}
+    with pytest.raises(ValueError, match="unknown learner"):
+        make_config("nope")
+    learner = Learner(make_config("cql_mlp"))
+    assert isinstance(learner.networks["A"], MLPQ) and learner.networks["A"].num_parameters == 67
+
+
+def test_target_network_is_copied_on_schedule():
+    learner = Learner(make_config("vqdqn", seed=0, target_update_interval=3))
+    rng = np.random.default_rng(1)
+    batch = _one_action_dataset(16, rng)
+    start = learner.networks["target"].params["phi"].copy()
+    learner.update(batch)
+    learner.update(batch)
+    np.testing.assert_array_equal(learner.networks["target"].params["phi"], start)
+    learner.update(batch)
+    np.testing.assert_array_equal(learner.networks["target"].params["phi"], learner.networks["online"].params["phi"])
