@@ -26,10 +26,14 @@ setup(
     maintainer_email="maintainers@cq2l-ros.invalid",
     description="Offline CQ2L (conservative quantum Q-learning) for ROS 2 Jazzy",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "cq2l = cq2l_ros.cli:main",
+            "trainer_node = cq2l_ros.nodes.trainer_node:main",
+            "policy_node = cq2l_ros.nodes.policy_node:main",
+            "gym_bridge_node = cq2l_ros.nodes.gym_bridge_node:main",
+            "bag_recorder_node = cq2l_ros.nodes.bag_recorder_node:main",
+            "bag_player_node = cq2l_ros.nodes.bag_player_node:main",
         ],
     },
 )

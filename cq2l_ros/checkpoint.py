@@ -230,6 +230,9 @@ def write_atomic(path: str | os.PathLike, text: str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint is an ordinary file
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:
             handle.write(text)
@@ -257,9 +260,14 @@ class GreedyPolicy:
         self.obs_dim = self.members[0].obs_dim
         self.n_actions = self.members[0].n_actions
 
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Mean Q-values of one observation ``(D,)`` -> ``(A,)``, or of a batch."""
-        values = [q.q_values(obs) for q in self.members]
+    def q_values(self, obs: np.ndarray, shots: int = 0, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Mean Q-values of one observation ``(D,)`` -> ``(A,)``, or of a batch; with ``shots``
+        each circuit is read out from that many measurements instead of exactly."""
+        if shots > 0:
+            rng = rng if rng is not None else np.random.default_rng()
+            values = [q.sampled_q_values(obs, shots, rng) for q in self.members]
+        else:
+            values = [q.q_values(obs) for q in self.members]
         return values[0] if len(values) == 1 else np.mean(values, axis=0)
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:

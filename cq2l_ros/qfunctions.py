@@ -51,6 +51,13 @@ class QFunction(ABC):
             return self.forward(obs[None])[0][0]
         return self.forward(obs)[0]
 
+    def sampled_q_values(self, obs: np.ndarray, shots: int, rng: np.random.Generator) -> np.ndarray:
+        """Q-values read out from ``shots`` measurements per observable (exact if 0).
+
+        Classical Q-functions have nothing to sample and return exact values.
+        """
+        return self.q_values(obs)
+
     @property
     def num_parameters(self) -> int:
         """Total number of trainable scalars."""
@@ -123,6 +130,15 @@ class QuantumQ(QFunction):
         q = expectations * self.params["nu"]
         return q, ((obs, expectations, cache) if keep else None)
 
+    def sampled_q_values(self, obs: np.ndarray, shots: int, rng: np.random.Generator) -> np.ndarray:
+        if shots <= 0:
+            return self.q_values(obs)
+        obs = np.asarray(obs, dtype=float)
+        batch = self._check_obs(obs[None] if obs.ndim == 1 else obs)
+        est = self.circuit.sampled_expectations(self.params["phi"], self._angles(batch), shots, rng)
+        q = est * self.params["nu"]
+        return q[0] if obs.ndim == 1 else q
+
     def backward(self, cache: Any, dq: np.ndarray, wrt_inputs: bool = False) -> dict[str, np.ndarray]:
         obs, expectations, circuit_cache = cache
         nu = self.params["nu"]
@@ -192,6 +208,17 @@ class SingleQubitQ(QFunction):
         spec = env_spec(env_id)
         layers = spec.n_layers if n_layers is None else n_layers
         return cls(spec.obs_dim, spec.n_actions, layers, **kwargs)
+
+    def sampled_q_values(self, obs: np.ndarray, shots: int, rng: np.random.Generator) -> np.ndarray:
+        if shots <= 0:
+            return self.q_values(obs)
+        obs = np.asarray(obs, dtype=float)
+        batch = self._check_obs(obs[None] if obs.ndim == 1 else obs)
+        exact = self.circuit.forward(self._angles(batch))[0]
+        # Each readout axis is its own measurement setting: shots outcomes of +1 w.p. (1+<P>)/2.
+        plus = rng.binomial(shots, np.clip((1.0 + exact) / 2.0, 0.0, 1.0))
+        q = (2.0 * plus / shots - 1.0) * self.params["nu"]
+        return q[0] if obs.ndim == 1 else q
 
     def _angles(self, obs: np.ndarray) -> np.ndarray:
         batch = obs.shape[0]

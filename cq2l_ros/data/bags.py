@@ -109,6 +109,13 @@ class BagWriter:
         self.messages += 1
         self.rows += rows.shape[0]
 
+    def write_raw(self, cdr: bytes, n_rows: int, timestamp_ns: int) -> None:
+        """One already-serialised (and validated) message of ``n_rows`` transitions."""
+        self._time_ns = max(timestamp_ns, self._time_ns + 1)
+        self._writer.write(self._conn, self._time_ns, cdr)
+        self.messages += 1
+        self.rows += n_rows
+
     def write(self, transitions: Transitions, rows_per_message: int = 1) -> None:
         """All ``transitions``, ``rows_per_message`` per message."""
         rows = transitions.to_rows()

@@ -164,10 +164,8 @@ class ReuploadingCircuit:
                 f"got {enc_angles.shape}"
             )
 
-    def forward(
-        self, var_angles: np.ndarray, enc_angles: np.ndarray, keep: bool = False
-    ) -> tuple[np.ndarray, CircuitCache | None]:
-        """Expectations ``(B, n_observables)``; with ``keep`` also the cache for ``backward``."""
+    def _evolve(self, var_angles: np.ndarray, enc_angles: np.ndarray, keep: bool):
+        """Final states ``(B, N)`` and, with ``keep``, what the backward pass needs."""
         self._check_angles(var_angles, enc_angles)
         batch = enc_angles.shape[0]
         factors, krons, state = self._layers(var_angles)
@@ -191,11 +189,32 @@ class ReuploadingCircuit:
                 state = state @ self._g_t
             if keep:
                 chis.append(chi)
-        probs = state.real**2 + state.imag**2
-        expectations = probs @ self._obs
         if not keep:
-            return expectations, None
-        return expectations, CircuitCache(factors, krons, phases, chis, state, var_angles)
+            return state, None
+        return state, CircuitCache(factors, krons, phases, chis, state, var_angles)
+
+    def forward(
+        self, var_angles: np.ndarray, enc_angles: np.ndarray, keep: bool = False
+    ) -> tuple[np.ndarray, CircuitCache | None]:
+        """Expectations ``(B, n_observables)``; with ``keep`` also the cache for ``backward``."""
+        state, cache = self._evolve(var_angles, enc_angles, keep)
+        return self.probabilities_of(state) @ self._obs, cache
+
+    @staticmethod
+    def probabilities_of(state: np.ndarray) -> np.ndarray:
+        """Computational-basis probabilities of states ``(B, N)``."""
+        return state.real**2 + state.imag**2
+
+    def sampled_expectations(
+        self, var_angles: np.ndarray, enc_angles: np.ndarray, shots: int, rng: np.random.Generator
+    ) -> np.ndarray:
+        """Expectations estimated from ``shots`` computational-basis measurements per sample,
+        as a QPU reports them (all observables are Z products, so one setting serves all)."""
+        state, _ = self._evolve(var_angles, enc_angles, keep=False)
+        probs = self.probabilities_of(state)
+        probs = probs / probs.sum(axis=1, keepdims=True)
+        counts = np.stack([rng.multinomial(shots, p) for p in probs])
+        return (counts @ self._obs) / shots
 
     def backward(
         self, cache: CircuitCache, d_expectations: np.ndarray

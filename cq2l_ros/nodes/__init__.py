@@ -1,0 +1,1 @@
+"""rclpy nodes: thin adapters between DDS messages and the numpy core."""

@@ -1,0 +1,90 @@
+"""bag_player_node: plays a transitions bag onto cq2l/transitions.
+
+The whole bag is validated before the first message goes out, so a corrupt or truncated bag
+is an error and a non-zero exit with nothing published. ``rate`` > 0 paces messages at that
+many per second; ``rate`` = 0 plays as fast as the subscribers take it without loss: reliable
+keep-all QoS, and after every ``chunk`` messages the player waits until all subscribers have
+acknowledged them.
+"""
+
+from __future__ import annotations
+
+import time
+
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import Float32MultiArray
+
+from cq2l_ros.data.bags import BagError, iter_bag_messages, read_bag
+from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, declare, run
+
+
+class BagPlayerNode(Node):
+    """Publishes a bag's messages (CDR bytes as stored) and exits."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("bag_player_node", **kwargs)
+        bag = declare(self, "bag", "", "bag folder or .mcap/.db3 file to play (required)")
+        self.rate = declare(self, "rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0)
+        self.chunk = declare(self, "chunk", 50, "messages between acknowledgement waits when rate = 0", minimum=1)
+        self.wait_for = declare(self, "wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0)
+        self.ack_timeout = declare(self, "ack_timeout", 30.0, "seconds to wait for acknowledgements", minimum=0.1)
+        if not bag:
+            raise ValueError("parameter bag: a bag is required")
+        try:
+            contents = read_bag(bag)  # validates every message first
+        except BagError as err:
+            raise ValueError(str(err)) from None
+        self.total_rows = len(contents.transitions)
+        self.messages = [raw for _, raw in iter_bag_messages(bag)]
+        self.pub = self.create_publisher(Float32MultiArray, TRANSITIONS_TOPIC, TRANSITIONS_QOS)
+        self.done = Future()
+        self.exit_code = 0
+        self.sent = 0
+        self.started = 0.0
+        self.get_logger().info(f"playing {bag}: {len(self.messages)} messages, {self.total_rows} transitions")
+        self.timer = self.create_timer(1.0 / self.rate if self.rate > 0 else 0.01, self.on_timer)
+
+    def on_timer(self) -> None:
+        """Wait for subscribers, then publish (paced or in acknowledged chunks)."""
+        if self.sent == 0 and self.started == 0.0:
+            if self.pub.get_subscription_count() < self.wait_for:
+                self.get_logger().info("waiting for subscribers", throttle_duration_sec=5.0)
+                return
+            self.started = time.perf_counter()
+        if self.rate > 0:
+            self.pub.publish(self.messages[self.sent])
+            self.sent += 1
+        else:
+            end = min(len(self.messages), self.sent + self.chunk)
+            for raw in self.messages[self.sent : end]:
+                self.pub.publish(raw)
+            self.sent = end
+            if not self.pub.wait_for_all_acked(Duration(seconds=self.ack_timeout)):
+                self.get_logger().error("subscribers did not acknowledge in time; stopping")
+                self.exit_code = 1
+                self._finish()
+                return
+        if self.sent >= len(self.messages):
+            if self.rate > 0:
+                self.pub.wait_for_all_acked(Duration(seconds=self.ack_timeout))
+            self._finish()
+
+    def _finish(self) -> None:
+        seconds = time.perf_counter() - self.started
+        self.timer.cancel()
+        self.get_logger().info(
+            f"played {self.sent} messages ({self.total_rows if self.sent == len(self.messages) else '?'} "
+            f"transitions) in {seconds:.2f}s"
+        )
+        self.done.set_result(self.sent)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``bag_player_node``."""
+    return run(BagPlayerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,127 @@
+"""bag_recorder_node: records cq2l/transitions to a rosbag2 bag (MCAP or sqlite3).
+
+Messages are stored as received (CDR bytes); each is validated against the transition
+contract first, and an invalid one is counted and not recorded. The publishers' offered QoS
+goes into the bag's metadata. The bag appears under its name only when recording ends
+cleanly (Ctrl-C, SIGTERM, or ``max_messages`` reached), so a half-written bag never looks
+complete.
+"""
+
+from __future__ import annotations
+
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+from rclpy.task import Future
+from std_msgs.msg import Float32MultiArray
+
+from cq2l_ros.data.bags import STORAGES, BagError, BagWriter, reliable_qos
+from cq2l_ros.data.codec import CodecError, check_layout, check_rows, infer_obs_dim, parse_float32_multiarray_cdr
+from cq2l_ros.nodes.common import (
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    TRANSITIONS_QOS,
+    TRANSITIONS_TOPIC,
+    declare,
+    diagnostic_array,
+    run,
+)
+
+
+def rosbags_qos(profile):
+    """An rclpy ``QoSProfile`` as the ``rosbags`` Qos recorded in bag metadata."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    def t(duration) -> QosTime:
+        ns = duration.nanoseconds
+        return QosTime(0x7FFFFFFF, 0xFFFFFFFF) if ns <= 0 or ns >= 2**63 - 1 else QosTime(ns // 10**9, ns % 10**9)
+
+    history = {HistoryPolicy.KEEP_ALL: QosHistory.KEEP_ALL}.get(profile.history, QosHistory.KEEP_LAST)
+    reliability = {ReliabilityPolicy.BEST_EFFORT: QosReliability.BEST_EFFORT}.get(profile.reliability, QosReliability.RELIABLE)
+    durability = {DurabilityPolicy.TRANSIENT_LOCAL: QosDurability.TRANSIENT_LOCAL}.get(profile.durability, QosDurability.VOLATILE)
+    return Qos(history, profile.depth, reliability, durability, t(profile.deadline), t(profile.lifespan),
+               QosLiveliness.AUTOMATIC, t(profile.liveliness_lease_duration), False)
+
+
+class BagRecorderNode(Node):
+    """Writes every valid transitions message to one bag."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("bag_recorder_node", **kwargs)
+        self.output = declare(self, "output", "", "bag folder to create (required; must not exist)")
+        self.storage = declare(self, "storage", "mcap", "storage plugin: mcap or sqlite3")
+        self.max_messages = declare(self, "max_messages", 0, "stop after this many messages (0: until shut down)",
+                                    minimum=0)
+        self.obs_dim = declare(self, "obs_dim", 0, "observation length to enforce (0: from the first message)",
+                               minimum=0)
+        if not self.output:
+            raise ValueError("parameter output: a bag folder is required")
+        if self.storage not in STORAGES:
+            raise ValueError(f"parameter storage: must be one of {STORAGES}, got {self.storage!r}")
+        self.writer: BagWriter | None = None
+        self.rejected = 0
+        self.done = Future()
+        self.exit_code = 0
+        self.create_subscription(Float32MultiArray, TRANSITIONS_TOPIC, self.on_message, TRANSITIONS_QOS, raw=True)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(f"recording {TRANSITIONS_TOPIC} to {self.output} ({self.storage})")
+
+    def _open(self) -> BagWriter:
+        infos = self.get_publishers_info_by_topic(self.resolve_topic_name(TRANSITIONS_TOPIC))
+        qos = rosbags_qos(infos[0].qos_profile) if infos else reliable_qos()
+        try:
+            return BagWriter(self.output, self.storage, {"obs_dim": self.obs_dim, "recorded_by": self.get_name()}, qos)
+        except BagError as err:
+            raise ValueError(str(err)) from None
+
+    def on_message(self, raw: bytes) -> None:
+        """Validate and append one message."""
+        try:
+            dims, offset, data = parse_float32_multiarray_cdr(raw)
+            if not self.obs_dim:
+                if len(dims) != 2:
+                    raise CodecError("layout must have 2 dimensions (transition, field)")
+                self.obs_dim = infer_obs_dim(dims[1][1])
+            n_rows = check_layout(dims, offset, len(data), self.obs_dim)
+            check_rows(data.astype(float).reshape(n_rows, -1), self.obs_dim)
+        except CodecError as err:
+            self.rejected += 1
+            self.get_logger().warning(f"message not recorded: {err}", throttle_duration_sec=5.0)
+            return
+        if self.writer is None:
+            try:
+                self.writer = self._open()
+            except ValueError as err:
+                self.get_logger().error(str(err))
+                self.exit_code = 2
+                self.done.set_result(None)
+                return
+        self.writer.write_raw(bytes(raw), n_rows, time.time_ns())
+        if self.max_messages and self.writer.messages >= self.max_messages and not self.done.done():
+            self.done.set_result(None)
+
+    def publish_diagnostics(self) -> None:
+        """Messages and rows written, messages rejected."""
+        w = self.writer
+        values = {"messages": w.messages if w else 0, "rows": w.rows if w else 0, "rejected": self.rejected}
+        self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: recorder", values))
+
+    def on_shutdown(self) -> None:
+        """Close the bag (moves it into place)."""
+        if self.writer is not None:
+            path = self.writer.close()
+            self.get_logger().info(f"wrote {path}: {self.writer.messages} messages, {self.writer.rows} transitions")
+        elif not self.exit_code:
+            self.get_logger().warning("no valid message received; no bag written")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``bag_recorder_node``."""
+    return run(BagRecorderNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,136 @@
+"""What every node shares: QoS profiles, parameter declaration, diagnostics, the main idiom."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from cq2l_ros.data.codec import layout_dims, serialize_float32_multiarray_cdr
+
+#: Relative names: in the root namespace they resolve to the contract's /cq2l/... topics.
+TRANSITIONS_TOPIC = "cq2l/transitions"
+MODEL_TOPIC = "cq2l/policy_model"
+OBSERVATION_TOPIC = "observation"
+ACTION_TOPIC = "action"
+Q_VALUES_TOPIC = "q_values"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+#: Transitions: reliable and keep-all, so a fast sender is flow-controlled instead of
+#: overwriting unread samples (a depth-10 reader lost half of a burst in measurements).
+TRANSITIONS_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+#: The model: latched, so a policy that starts later still gets the newest one.
+MODEL_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+#: Observation / action / q_values: reliable, depth 10.
+IO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def declare(
+    node: Node,
+    name: str,
+    default: Any,
+    description: str,
+    read_only: bool = False,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    additional: str = "",
+) -> Any:
+    """Declare a parameter with a descriptor (and range) and return its value."""
+    descriptor = ParameterDescriptor(description=description, read_only=read_only, additional_constraints=additional)
+    if isinstance(default, list) and not default:  # an empty list does not say its type
+        value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor).value
+        return list(value) if value is not None else []
+    if minimum is not None or maximum is not None:
+        if isinstance(default, bool):
+            pass
+        elif isinstance(default, int):
+            descriptor.integer_range = [IntegerRange(
+                from_value=int(minimum if minimum is not None else -(2**31)),
+                to_value=int(maximum if maximum is not None else 2**31 - 1), step=0,
+            )]
+        elif isinstance(default, float):
+            descriptor.floating_point_range = [FloatingPointRange(
+                from_value=float(minimum if minimum is not None else -1e300),
+                to_value=float(maximum if maximum is not None else 1e300), step=0.0,
+            )]
+    return node.declare_parameter(name, default, descriptor).value
+
+
+def diagnostic_array(
+    node: Node, name: str, values: dict[str, Any], level: bytes = DiagnosticStatus.OK, message: str = "ok"
+) -> DiagnosticArray:
+    """A ``DiagnosticArray`` with one status of ``values`` as key-value pairs."""
+    array = DiagnosticArray()
+    array.header.stamp = node.get_clock().now().to_msg()
+    status = DiagnosticStatus(level=level, name=name, message=message, hardware_id=node.get_fully_qualified_name())
+    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    array.status = [status]
+    return array
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def transitions_cdr(rows) -> bytes:
+    """Serialised ``Float32MultiArray`` of transition rows (published as raw bytes)."""
+    return serialize_float32_multiarray_cdr(rows)
+
+
+def float_array_msg(values, label: str):
+    """A 1-D ``Float32MultiArray`` message."""
+    from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+    msg = Float32MultiArray()
+    values = [float(v) for v in values]
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
+    msg.data = values
+    return msg
+
+
+def run(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
+    """The Jazzy main idiom: init, spin until Ctrl-C / SIGTERM / shutdown, clean up.
+
+    A node may define ``on_shutdown()`` (called once, before destruction), ``exit_code``, and
+    ``done`` (an ``rclpy.task.Future``; spinning stops when it completes).
+    """
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = node_factory()
+        done = getattr(node, "done", None)  # nodes with a finite job finish a Future
+        if done is not None:
+            rclpy.spin_until_future_complete(node, done)
+        else:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as err:  # bad parameters or inputs found at start-up
+        print(f"error: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            hook = getattr(node, "on_shutdown", None)
+            if hook is not None:
+                hook()
+            code = code or int(getattr(node, "exit_code", 0))
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+__all__ = ["layout_dims", "run", "declare", "diagnostic_array"]

@@ -1,0 +1,224 @@
+"""gym_bridge_node: plays a gymnasium task through the policy over DDS.
+
+Publishes ``observation``, waits for ``action`` (``timeout`` seconds; a missing answer is
+counted, the observation re-sent), steps the environment, and publishes every transition on
+``cq2l/transitions`` and each episode's return on ``episode_return``. At the end: a summary
+(mean/std return, action latency percentiles, missing answers) in the log, ``/diagnostics``
+and optionally a JSON file; then the node exits.
+
+Answers are matched to observations by order (the policy answers every valid observation in
+order); before the first episode the bridge waits until the policy answers at all, and
+drains late duplicates, so start-up does not shift the pairing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import Float32, Float32MultiArray, Int32
+
+from cq2l_ros.checkpoint import write_atomic
+from cq2l_ros.envs import ENVS, env_spec
+from cq2l_ros.evaluation import EVAL_SEED_OFFSET, make_env
+from cq2l_ros.nodes.common import (
+    ACTION_TOPIC,
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    IO_QOS,
+    OBSERVATION_TOPIC,
+    TRANSITIONS_QOS,
+    TRANSITIONS_TOPIC,
+    declare,
+    diagnostic_array,
+    float_array_msg,
+    run,
+    transitions_cdr,
+)
+
+MODES = ("greedy", "random", "epsilon")
+
+
+class GymBridgeNode(Node):
+    """A state machine driven by answers and a timeout timer; never blocks the executor."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("gym_bridge_node", **kwargs)
+        env_id = declare(self, "env_id", "CartPole-v0", f"environment: one of {', '.join(ENVS)}")
+        self.episodes = declare(self, "episodes", 10, "episodes to play", minimum=1)
+        self.mode = declare(self, "mode", "greedy", "greedy (policy), random, or epsilon (epsilon-greedy over it)")
+        self.epsilon = declare(self, "epsilon", 0.1, "random-action probability in epsilon mode", minimum=0.0, maximum=1.0)
+        self.timeout = declare(self, "timeout", 1.0, "seconds to wait for an action before re-sending", minimum=0.001)
+        self.startup_timeout = declare(self, "startup_timeout", 60.0, "seconds to wait for a first answer", minimum=0.1)
+        seed = declare(self, "seed", 0, "seed of the episodes (reset seeds) and of random actions")
+        self.publish_transitions = declare(self, "publish_transitions", True, "publish transitions on cq2l/transitions")
+        self.summary_file = declare(self, "summary_file", "", "write the summary as JSON here ('' = don't)")
+        if env_id not in ENVS:
+            raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
+        if self.mode not in MODES:
+            raise ValueError(f"parameter mode: must be one of {MODES}, got {self.mode!r}")
+        self.env_id, self.spec = env_id, env_spec(env_id)
+        self.env = make_env(env_id)
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.done = Future()
+        self.exit_code = 0
+
+        self.obs_pub = self.create_publisher(Float32MultiArray, OBSERVATION_TOPIC, IO_QOS)
+        self.transitions_pub = self.create_publisher(Float32MultiArray, TRANSITIONS_TOPIC, TRANSITIONS_QOS)
+        self.return_pub = self.create_publisher(Float32, "episode_return", IO_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_subscription(Int32, ACTION_TOPIC, self.on_action, IO_QOS)
+
+        self.returns: list[float] = []
+        self.latencies: list[float] = []
+        self.missing = 0
+        self.stale = 0  # answers still owed to re-sent observations: skipped when they come
+        self.steps = 0
+        self.episode = 0
+        self.episode_return = 0.0
+        self.obs = None
+        self.sent_at = 0.0
+        self.started = time.monotonic()
+        self.state = "probing" if self.mode != "random" else "running"
+        self.drain_until = 0.0
+        self._reset()
+        self.create_timer(0.005, self.on_timer)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(f"bridge: {self.episodes} episodes of {env_id}, mode {self.mode}")
+        if self.mode == "random":
+            self.create_timer(0.0, self._random_step)
+        else:
+            self._send()
+
+    # ---- environment ---------------------------------------------------------------------
+
+    def _reset(self) -> None:
+        # Episode seeds are disjoint from data collection's (see evaluation.EVAL_SEED_OFFSET).
+        obs, _ = self.env.reset(seed=EVAL_SEED_OFFSET + self.seed * self.episodes + self.episode)
+        self.obs = np.asarray(obs, dtype=np.float64)
+        self.episode_return = 0.0
+
+    def _send(self) -> None:
+        self.sent_at = time.monotonic()
+        self.obs_pub.publish(float_array_msg(self.obs, "observation"))
+
+    def _step(self, action: int) -> None:
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.steps += 1
+        self.episode_return += float(reward)
+        if self.publish_transitions:
+            row = np.concatenate([self.obs, [action, reward], next_obs, [terminated, truncated]])
+            self.transitions_pub.publish(transitions_cdr(row[None]))
+        self.obs = np.asarray(next_obs, dtype=np.float64)
+        if terminated or truncated:
+            self.returns.append(self.episode_return)
+            self.return_pub.publish(Float32(data=self.episode_return))
+            self.get_logger().info(f"episode {self.episode + 1}/{self.episodes}: return {self.episode_return:.1f}")
+            self.episode += 1
+            if self.episode >= self.episodes:
+                self.finish()
+                return
+            self._reset()
+
+    def _random_step(self) -> None:
+        if self.state == "running":
+            self._step(int(self.rng.integers(self.spec.n_actions)))
+
+    # ---- answers ----------------------------------------------------------------------------
+
+    def on_action(self, msg: Int32) -> None:
+        """Pair the answer with the pending observation and step."""
+        now = time.monotonic()
+        if self.state == "probing":
+            self.state = "draining"  # late answers to earlier probes are dropped while draining
+            self.drain_until = now + max(0.2, 2 * self.timeout)
+            return
+        if self.state != "running":
+            return
+        if self.stale > 0:
+            self.stale -= 1
+            return
+        action = int(msg.data)
+        if not 0 <= action < self.spec.n_actions:
+            self.get_logger().warning(f"action {action} out of range; counted as missing", throttle_duration_sec=5.0)
+            self.missing += 1
+            self._send()
+            return
+        self.latencies.append(now - self.sent_at)
+        if self.mode == "epsilon" and self.rng.random() < self.epsilon:
+            action = int(self.rng.integers(self.spec.n_actions))
+        self._step(action)
+        if self.state == "running":
+            self._send()
+
+    def on_timer(self) -> None:
+        """Timeouts, probing and draining."""
+        now = time.monotonic()
+        if self.state == "probing":
+            if now - self.started > self.startup_timeout:
+                self.get_logger().error(f"no answer from a policy on '{ACTION_TOPIC}' in {self.startup_timeout:.0f}s")
+                self.exit_code = 1
+                self.finish()
+            elif now - self.sent_at > self.timeout:
+                self._send()
+        elif self.state == "draining" and now >= self.drain_until:
+            self.state = "running"
+            self._send()
+        elif self.state == "running" and self.mode != "random" and now - self.sent_at > self.timeout:
+            self.missing += 1
+            self.stale += 1
+            self.get_logger().warning(f"no action within {self.timeout}s; re-sending (missing: {self.missing})",
+                                      throttle_duration_sec=5.0)
+            self._send()
+
+    # ---- summary -------------------------------------------------------------------------
+
+    def summary(self) -> dict:
+        """Returns, latencies and missing answers so far."""
+        lat = np.array(self.latencies) * 1e3
+        pct = {f"latency_p{p}_ms": float(np.percentile(lat, p)) if lat.size else float("nan") for p in (50, 90, 99)}
+        return {
+            "env_id": self.env_id, "mode": self.mode, "episodes": len(self.returns), "steps": self.steps,
+            "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
+            "std_return": float(np.std(self.returns)) if self.returns else float("nan"),
+            "returns": self.returns, "missing_answers": self.missing, **pct,
+            "latency_max_ms": float(lat.max()) if lat.size else float("nan"), "answers": int(lat.size),
+        }
+
+    def finish(self) -> None:
+        """Log, publish and write the summary; complete ``done``."""
+        if self.state == "finished":
+            return
+        self.state = "finished"
+        summary = self.summary()
+        self.get_logger().info(
+            f"summary: mean return {summary['mean_return']:.1f} +- {summary['std_return']:.1f} over "
+            f"{summary['episodes']} episodes; action latency p50 {summary['latency_p50_ms']:.3f} ms, "
+            f"p99 {summary['latency_p99_ms']:.3f} ms; missing answers {summary['missing_answers']}"
+        )
+        self.publish_diagnostics()
+        if self.summary_file:
+            write_atomic(self.summary_file, json.dumps(summary, indent=2))
+        self.env.close()
+        self.done.set_result(summary)
+
+    def publish_diagnostics(self) -> None:
+        """Progress and the running summary."""
+        s = self.summary()
+        values = {k: v for k, v in s.items() if k != "returns"}
+        level = DiagnosticStatus.OK if self.missing == 0 else DiagnosticStatus.WARN
+        self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: bridge", values, level, self.state))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``gym_bridge_node``."""
+    return run(GymBridgeNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

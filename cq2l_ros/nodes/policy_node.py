@@ -1,0 +1,167 @@
+"""policy_node: answers each valid observation with the greedy action and its Q-values.
+
+Subscribes ``observation`` (Float32MultiArray, 1-D) and ``cq2l/policy_model`` (String with
+checkpoint JSON, transient_local); publishes ``action`` (Int32) and ``q_values``
+(Float32MultiArray). Invalid observations get no answer, a throttled warning and a counter in
+``/diagnostics``; a model that does not validate is rejected and the old one kept.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, Int32, String
+
+from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
+from cq2l_ros.data.codec import CodecError, parse_float32_multiarray_cdr
+from cq2l_ros.nodes.common import (
+    ACTION_TOPIC,
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    IO_QOS,
+    MODEL_QOS,
+    MODEL_TOPIC,
+    OBSERVATION_TOPIC,
+    Q_VALUES_TOPIC,
+    declare,
+    diagnostic_array,
+    float_array_msg,
+    run,
+)
+
+REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
+
+
+class PolicyNode(Node):
+    """Serves a ``GreedyPolicy`` over DDS; models swap atomically between two observations."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("policy_node", **kwargs)
+        self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint JSON to load at start ('' = none)")
+        self.subscribe_model = declare(self, "subscribe_model", True, "take new models from cq2l/policy_model")
+        self.shots = declare(self, "shots", 0, "measurements per observable for the readout (0 = exact)", minimum=0)
+        self.publish_q_values = declare(self, "publish_q_values", True, "also publish q_values for each answer")
+        seed = declare(self, "seed", 0, "seed of the finite-shot sampler")
+        period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
+        self.warn_period = declare(self, "warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0)
+        self.rng = np.random.default_rng(seed)
+        self.policy: GreedyPolicy | None = None
+        self.model_info: dict = {}
+        self.answered = 0
+        self.rejected = dict.fromkeys(REJECT_REASONS, 0)
+        self.models_loaded = 0
+        self.models_rejected = 0
+        self.busy_seconds = 0.0
+
+        self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, IO_QOS)
+        self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, IO_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        # Raw subscription: the CDR bytes go through the package's strict parser, so any
+        # malformed message is one counted rejection, never an exception in the executor.
+        self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self.on_observation, IO_QOS, raw=True)
+        if self.subscribe_model:
+            self.create_subscription(String, MODEL_TOPIC, self.on_model, MODEL_QOS)
+        if self.checkpoint_path:
+            try:
+                self._install(Checkpoint.load(self.checkpoint_path), f"file {self.checkpoint_path}")
+            except CheckpointError as err:
+                raise ValueError(f"parameter checkpoint: {err}") from None
+        self.create_timer(period, self.publish_diagnostics)
+        self.get_logger().info(
+            f"policy ready: model {'loaded' if self.policy else 'awaited on ' + MODEL_TOPIC}, shots={self.shots}"
+        )
+
+    # ---- models ------------------------------------------------------------------------
+
+    def _install(self, checkpoint: Checkpoint, source: str) -> None:
+        policy = GreedyPolicy(checkpoint)
+        self.policy = policy  # one assignment: the next observation sees the whole new model
+        self.models_loaded += 1
+        self.model_info = {
+            "env_id": checkpoint.metadata.get("env_id", "?"),
+            "updates": checkpoint.metadata.get("updates", "?"),
+            "kind": checkpoint.architecture.get("kind"),
+        }
+        self.get_logger().info(
+            f"model from {source}: {self.model_info['kind']} for {self.model_info['env_id']}, "
+            f"{self.model_info['updates']} updates"
+        )
+
+    def on_model(self, msg: String) -> None:
+        """Validate and swap in a model; an invalid one is rejected and the old one kept."""
+        try:
+            checkpoint = Checkpoint.from_json(msg.data, MODEL_TOPIC)
+            self._install(checkpoint, MODEL_TOPIC)
+        except (CheckpointError, ValueError) as err:
+            self.models_rejected += 1
+            self.get_logger().error(f"rejected model: {err}", throttle_duration_sec=self.warn_period)
+
+    # ---- observations ------------------------------------------------------------------
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.rejected[reason] += 1
+        self.get_logger().warning(
+            f"observation ignored ({reason}): {detail}", throttle_duration_sec=self.warn_period
+        )
+
+    def parse_observation(self, raw: bytes) -> np.ndarray | None:
+        """The observation vector, or None after counting why it cannot be used."""
+        try:
+            dims, offset, data = parse_float32_multiarray_cdr(raw)
+        except CodecError as err:
+            self._reject("malformed", str(err))
+            return None
+        if len(data) == 0:
+            self._reject("empty", "no values")
+            return None
+        if dims and (offset != 0 or int(np.prod([d[1] for d in dims])) != len(data)):
+            self._reject("malformed", f"layout {dims} (offset {offset}) does not describe {len(data)} values")
+            return None
+        if self.policy is None:
+            self._reject("no_model", "no model yet")
+            return None
+        if len(data) != self.policy.obs_dim:
+            self._reject("wrong_length", f"{len(data)} values, the model takes {self.policy.obs_dim}")
+            return None
+        obs = data.astype(np.float64)
+        if not np.all(np.isfinite(obs)):
+            self._reject("non_finite", "NaN or Inf")
+            return None
+        return obs
+
+    def on_observation(self, raw: bytes) -> None:
+        """Answer with the greedy action (and the Q-values)."""
+        start = time.perf_counter()
+        obs = self.parse_observation(raw)
+        if obs is None:
+            return
+        policy = self.policy
+        q = policy.q_values(obs, self.shots, self.rng)
+        self.action_pub.publish(Int32(data=int(np.argmax(q))))
+        if self.publish_q_values:
+            self.q_pub.publish(float_array_msg(q, "action"))
+        self.answered += 1
+        self.busy_seconds += time.perf_counter() - start
+
+    def publish_diagnostics(self) -> None:
+        """Counters and the model in use."""
+        values = {"answered": self.answered, "models_loaded": self.models_loaded,
+                  "models_rejected": self.models_rejected, "shots": self.shots,
+                  "mean_answer_us": 1e6 * self.busy_seconds / max(1, self.answered)}
+        values.update({f"rejected_{k}": v for k, v in self.rejected.items()})
+        values.update({f"model_{k}": v for k, v in self.model_info.items()})
+        level = DiagnosticStatus.OK if self.policy is not None else DiagnosticStatus.WARN
+        message = "serving" if self.policy is not None else "no model yet"
+        self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: policy", values, level, message))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``policy_node``."""
+    return run(PolicyNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

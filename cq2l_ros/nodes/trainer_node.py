@@ -1,0 +1,219 @@
+"""trainer_node: CQ2L from bags (at start) and the live cq2l/transitions topic.
+
+Updates run in short time slices on a timer, so the single-threaded executor keeps serving
+the subscription between slices. Every ``publish_every`` updates the model goes out on
+``cq2l/policy_model`` (transient_local); every ``checkpoint_every`` updates, and on shutdown,
+a checkpoint is written atomically; ``resume`` continues from it (optimiser state included).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, String
+
+from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+from cq2l_ros.data.bags import BagError, read_bags
+from cq2l_ros.data.codec import CodecError, check_layout, check_rows, parse_float32_multiarray_cdr
+from cq2l_ros.data.dataset import ReplayBuffer
+from cq2l_ros.envs import ENVS, env_spec
+from cq2l_ros.learners import PRESETS, Learner, make_config
+from cq2l_ros.nodes.common import (
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    MODEL_QOS,
+    MODEL_TOPIC,
+    TRANSITIONS_QOS,
+    TRANSITIONS_TOPIC,
+    declare,
+    diagnostic_array,
+    run,
+)
+
+CHECKPOINT_NAME = "checkpoint.json"
+
+
+class TrainerNode(Node):
+    """Owns one learner and one bounded dataset."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("trainer_node", **kwargs)
+        env_id = declare(self, "env_id", "CartPole-v0", f"environment: one of {', '.join(ENVS)}")
+        learner_name = declare(self, "learner", "cq2l", f"learner: one of {', '.join(PRESETS)}")
+        alpha = declare(self, "alpha", -1.0, "conservative penalty weight (< 0: the learner's default)")
+        seed = declare(self, "seed", 0, "seed of initialisation and sampling")
+        batch_size = declare(self, "batch_size", 16, "updates' batch size", minimum=1)
+        gamma = declare(self, "gamma", 0.99, "discount", minimum=0.0, maximum=1.0)
+        bags = declare(self, "bags", [], "rosbag2 bags (folders or .mcap/.db3 files) loaded at start")
+        self.subscribe = declare(self, "subscribe", True, "also take transitions from cq2l/transitions")
+        capacity = declare(self, "capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1)
+        self.min_transitions = declare(self, "min_transitions", 1000, "transitions needed before training", minimum=1)
+        self.max_updates = declare(self, "max_updates", 0, "stop training after this many updates (0: never)", minimum=0)
+        self.publish_every = declare(self, "publish_every", 1000, "updates between model messages", minimum=1)
+        ckpt_dir = declare(self, "checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)")
+        self.checkpoint_every = declare(self, "checkpoint_every", 1000, "updates between checkpoints", minimum=1)
+        resume = declare(self, "resume", False, "continue from checkpoint_dir/checkpoint.json if present")
+        self.slice_s = declare(self, "update_slice", 0.02, "seconds of updates per timer tick", minimum=0.001)
+        period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
+
+        if env_id not in ENVS:
+            raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
+        if learner_name not in PRESETS:
+            raise ValueError(f"parameter learner: unknown learner {learner_name!r}; known: {', '.join(PRESETS)}")
+        self.spec = env_spec(env_id)
+        self.checkpoint_path = Path(ckpt_dir) / CHECKPOINT_NAME if ckpt_dir else None
+        self.learner = self._make_learner(env_id, learner_name, alpha, seed, batch_size, gamma, resume)
+        self.dataset = ReplayBuffer(self.spec.obs_dim, capacity)
+        self.bag_rows = 0
+        if bags:
+            try:
+                contents = read_bags(bags, self.spec.obs_dim, self.spec.n_actions)
+            except BagError as err:
+                raise ValueError(f"parameter bags: {err}") from None
+            self.dataset.add(contents.transitions)
+            self.bag_rows = len(contents.transitions)
+            self.get_logger().info(f"loaded {self.bag_rows} transitions from {len(bags)} bag(s)")
+
+        self.messages_received = 0
+        self.rows_received = 0
+        self.rejected = 0
+        self.reject_reasons: dict[str, int] = {}
+        self.finished = False
+        self.last_saved = self.learner.updates
+        self._window = {"updates": 0, "time": time.perf_counter(), "td": 0.0, "gap": 0.0, "q": 0.0}
+        self.last_stats = {"td_loss": float("nan"), "conservative_gap": float("nan"), "mean_q": float("nan")}
+        self.update_seconds = 0.0
+
+        self.model_pub = self.create_publisher(String, MODEL_TOPIC, MODEL_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        if self.subscribe:
+            self.create_subscription(Float32MultiArray, TRANSITIONS_TOPIC, self.on_transitions, TRANSITIONS_QOS, raw=True)
+        self.create_timer(0.001, self.train_slice)
+        self.create_timer(period, self.publish_diagnostics)
+        if self.learner.updates:
+            self.publish_model()
+        self.get_logger().info(
+            f"trainer ready: {learner_name} on {env_id}, {len(self.dataset)} transitions, "
+            f"{self.learner.updates} updates so far, max_updates={self.max_updates or 'none'}"
+        )
+
+    def _make_learner(self, env_id, name, alpha, seed, batch_size, gamma, resume) -> Learner:
+        if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
+            try:
+                learner = Learner.from_checkpoint(Checkpoint.load(self.checkpoint_path))
+            except (CheckpointError, ValueError, KeyError) as err:
+                raise ValueError(f"cannot resume from {self.checkpoint_path}: {err}") from None
+            if learner.config.env_id != env_id:
+                raise ValueError(f"cannot resume: {self.checkpoint_path} is for {learner.config.env_id}, not {env_id}")
+            self.get_logger().info(f"resumed from {self.checkpoint_path} at {learner.updates} updates")
+            return learner
+        overrides = {"env_id": env_id, "seed": seed, "batch_size": batch_size, "gamma": gamma,
+                     "alpha": alpha if alpha >= 0 else None}
+        return Learner(make_config(name, **overrides))
+
+    # ---- data --------------------------------------------------------------------------
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.rejected += 1
+        self.reject_reasons[reason] = self.reject_reasons.get(reason, 0) + 1
+        self.get_logger().warning(f"transitions message rejected ({reason}): {detail}", throttle_duration_sec=5.0)
+
+    def on_transitions(self, raw: bytes) -> None:
+        """Validate one message (N >= 1 rows) and add it to the dataset."""
+        self.messages_received += 1
+        try:
+            dims, offset, data = parse_float32_multiarray_cdr(raw)
+            n_rows = check_layout(dims, offset, len(data), self.spec.obs_dim)
+            rows = data.astype(np.float64).reshape(n_rows, -1)
+            check_rows(rows, self.spec.obs_dim, self.spec.n_actions)
+        except CodecError as err:
+            self._reject("layout" if "layout" in str(err) or "dimension" in str(err) else "values", str(err))
+            return
+        self.dataset.add_rows(rows)
+        self.rows_received += n_rows
+
+    # ---- training ----------------------------------------------------------------------
+
+    def train_slice(self) -> None:
+        """Updates for up to ``update_slice`` seconds, then back to the executor."""
+        if self.finished or len(self.dataset) < self.min_transitions:
+            return
+        start = time.perf_counter()
+        learner, batch_size, w = self.learner, self.learner.config.batch_size, self._window
+        while time.perf_counter() - start < self.slice_s:
+            stats = learner.update(self.dataset.sample(learner.rng, batch_size))
+            w["updates"] += 1
+            w["td"] += stats.td_loss
+            w["gap"] += stats.conservative_gap
+            w["q"] += stats.mean_q
+            if learner.updates % self.publish_every == 0:
+                self.publish_model()
+            if self.checkpoint_path is not None and learner.updates % self.checkpoint_every == 0:
+                self.save_checkpoint()
+            if self.max_updates and learner.updates >= self.max_updates:
+                self.finish()
+                break
+        self.update_seconds += time.perf_counter() - start
+
+    def finish(self) -> None:
+        """Stop training: last model and checkpoint out, then keep serving diagnostics."""
+        self.finished = True
+        self.publish_model()
+        self.save_checkpoint()
+        self.get_logger().info(f"training finished: {self.learner.updates} updates")
+
+    def publish_model(self) -> None:
+        """The current policy on cq2l/policy_model (no optimiser state)."""
+        checkpoint = self.learner.checkpoint(self._metadata(), include_training_state=False)
+        self.model_pub.publish(String(data=checkpoint.to_json(include_training_state=False)))
+
+    def save_checkpoint(self) -> None:
+        """Atomic checkpoint with optimiser state (if a checkpoint_dir is set)."""
+        if self.checkpoint_path is None:
+            return
+        self.learner.checkpoint(self._metadata()).save(self.checkpoint_path)
+        self.last_saved = self.learner.updates
+
+    def _metadata(self) -> dict:
+        return {"dataset_rows": len(self.dataset), "bag_rows": self.bag_rows, "topic_rows": self.rows_received}
+
+    def on_shutdown(self) -> None:
+        """A final checkpoint, unless nothing changed since the last one."""
+        if self.checkpoint_path is not None and self.learner.updates != self.last_saved:
+            self.save_checkpoint()
+            self.get_logger().info(f"final checkpoint at {self.learner.updates} updates")
+
+    def publish_diagnostics(self) -> None:
+        """Training and ingest figures at ~1 Hz."""
+        w, now = self._window, time.perf_counter()
+        rate = w["updates"] / max(1e-9, now - w["time"])
+        if w["updates"]:
+            self.last_stats = {"td_loss": w["td"] / w["updates"], "conservative_gap": w["gap"] / w["updates"],
+                               "mean_q": w["q"] / w["updates"]}
+        self._window = {"updates": 0, "time": now, "td": 0.0, "gap": 0.0, "q": 0.0}
+        if self.finished:
+            state, level = "finished", DiagnosticStatus.OK
+        elif len(self.dataset) < self.min_transitions:
+            state, level = f"waiting for data ({len(self.dataset)}/{self.min_transitions})", DiagnosticStatus.WARN
+        else:
+            state, level = "training", DiagnosticStatus.OK
+        values = {
+            "updates": self.learner.updates, "updates_per_s": rate, "dataset_size": len(self.dataset),
+            "messages_received": self.messages_received, "rows_received": self.rows_received,
+            "rejected_messages": self.rejected, **self.last_stats,
+        }
+        values.update({f"rejected_{k}": v for k, v in self.reject_reasons.items()})
+        self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: trainer", values, level, state))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``trainer_node``."""
+    return run(TrainerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
