@@ -61,6 +61,7 @@ class BagRecorderNode(Node):
         if self.storage not in STORAGES:
             raise ValueError(f"parameter storage: must be one of {STORAGES}, got {self.storage!r}")
         self.writer: BagWriter | None = None
+        self.closed: BagWriter | None = None
         self.rejected = 0
         self.done = Future()
         self.exit_code = 0
@@ -112,9 +113,11 @@ class BagRecorderNode(Node):
     def on_shutdown(self) -> None:
         """Close the bag (moves it into place)."""
         if self.writer is not None:
-            path = self.writer.close()
-            self.get_logger().info(f"wrote {path}: {self.writer.messages} messages, {self.writer.rows} transitions")
-        elif not self.exit_code:
+            writer, self.writer = self.writer, None
+            path = writer.close()
+            self.closed = writer
+            self.get_logger().info(f"wrote {path}: {writer.messages} messages, {writer.rows} transitions")
+        elif not self.exit_code and self.closed is None:
             self.get_logger().warning("no valid message received; no bag written")
 
 

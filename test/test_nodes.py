@@ -1,0 +1,250 @@
+"""Each node's behaviour in-process, with real rclpy on Fast DDS (a private context per test)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float32MultiArray, Int32, String
+
+from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+from cq2l_ros.data.bags import read_bag, write_bag
+from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
+from cq2l_ros.learners import Learner, make_config
+from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, TRANSITIONS_QOS, float_array_msg
+from test_bags import make_transitions
+from rosutil import Graph
+
+
+@pytest.fixture
+def graph():
+    g = Graph()
+    yield g
+    g.close()
+
+
+def params(**values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def model_json(seed=0, updates=0):
+    learner = Learner(make_config("cq2l", seed=seed))
+    return learner.checkpoint({"updates": updates}, include_training_state=False).to_json(include_training_state=False)
+
+
+class Client:
+    """Publishes observations and collects answers."""
+
+    def __init__(self, graph: Graph) -> None:
+        self.node = graph.node("client")
+        self.obs_pub = self.node.create_publisher(Float32MultiArray, "observation", IO_QOS)
+        self.model_pub = self.node.create_publisher(String, "cq2l/policy_model", MODEL_QOS)
+        self.actions, self.q_values = [], []
+        self.node.create_subscription(Int32, "action", lambda m: self.actions.append(m.data), IO_QOS)
+        self.node.create_subscription(Float32MultiArray, "q_values", lambda m: self.q_values.append(list(m.data)), IO_QOS)
+
+    def send(self, values) -> None:
+        self.obs_pub.publish(float_array_msg(values, "observation"))
+
+
+def test_policy_answers_valid_and_ignores_invalid_observations(graph, tmp_path):
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    node = graph.add(PolicyNode(context=graph.context, parameter_overrides=params(checkpoint=str(ckpt))))
+    client = Client(graph)
+    assert graph.spin_until(lambda: node.count_subscribers("action") > 0 and client.obs_pub.get_subscription_count() > 0)
+    reference = GreedyPolicy(Checkpoint.load(ckpt))
+    good = [[0.01, 0.2, -0.03, 0.1], [0.5, -1.0, 0.1, 0.4], [-0.2, 0.0, 0.05, -0.3]]
+    bad_raw = [b"\x00\x01\x00\x00\x05", b"", serialize_float32_multiarray_cdr(np.zeros((1, 12)))[:-3]]
+    for obs in good:
+        client.send([1.0, 2.0])  # wrong length
+        client.send([float("nan")] * 4)
+        client.send([])
+        client.obs_pub.publish(bad_raw[len(client.actions) % 3])
+        client.send(obs)
+        graph.spin_until(lambda n=len(client.actions): len(client.actions) > n, 5)
+    assert graph.spin_until(lambda: len(client.q_values) == 3)
+    graph.spin_for(0.3)
+    assert client.actions == [int(reference.act(np.array(o, np.float32).astype(float))) for o in good]
+    np.testing.assert_allclose(client.q_values, [reference.q_values(np.array(o, np.float32).astype(float)) for o in good],
+                               rtol=1e-5)
+    assert node.rejected["wrong_length"] == 3 and node.rejected["non_finite"] == 3 and node.rejected["empty"] >= 3
+    assert node.rejected["malformed"] >= 2
+    assert node.answered == 3
+
+
+def test_policy_waits_for_a_model_then_swaps_and_rejects_bad_ones(graph):
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    node = graph.add(PolicyNode(context=graph.context))
+    client = Client(graph)
+    obs = [0.05, 0.1, -0.02, 0.2]
+    assert graph.spin_until(lambda: client.obs_pub.get_subscription_count() > 0)
+    client.send(obs)
+    assert graph.spin_until(lambda: node.rejected["no_model"] == 1)
+    assert client.actions == []
+    client.model_pub.publish(String(data=model_json(seed=1, updates=10)))
+    assert graph.spin_until(lambda: node.models_loaded == 1)
+    first = node.policy
+    for bad in ("{not json", json.dumps({"format": "cq2l_ros.checkpoint", "version": 1}), "x" * 100):
+        client.model_pub.publish(String(data=bad))
+        graph.spin_until(lambda: False, 0.2)
+    assert graph.spin_until(lambda: node.models_rejected == 3)
+    assert node.policy is first  # the old model is kept
+    client.send(obs)
+    assert graph.spin_until(lambda: len(client.q_values) == 1)
+    client.model_pub.publish(String(data=model_json(seed=2, updates=20)))
+    assert graph.spin_until(lambda: node.models_loaded == 2)
+    client.send(obs)
+    assert graph.spin_until(lambda: len(client.q_values) == 2)
+    assert client.q_values[0] != client.q_values[1]
+    assert node.model_info["updates"] == 20
+
+
+def test_policy_finite_shots_estimate_the_exact_q_values(graph, tmp_path):
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    node = graph.add(PolicyNode(context=graph.context, parameter_overrides=params(checkpoint=str(ckpt), shots=20000)))
+    client = Client(graph)
+    assert graph.spin_until(lambda: client.obs_pub.get_subscription_count() > 0)
+    obs = [0.3, -0.1, 0.2, 0.5]
+    for _ in range(2):
+        client.send(obs)
+    assert graph.spin_until(lambda: len(client.q_values) == 2)
+    exact = GreedyPolicy(Checkpoint.load(ckpt)).q_values(np.array(obs, np.float32).astype(float))
+    assert client.q_values[0] != client.q_values[1]  # sampled, so each readout differs
+    np.testing.assert_allclose(client.q_values[0], exact, atol=0.05)
+    assert node.shots == 20000
+
+
+def test_trainer_learns_from_bag_and_topic_publishes_and_resumes(graph, tmp_path):
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(200), rows_per_message=10)
+    ckpt_dir = tmp_path / "ckpt"
+    trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=250, max_updates=300, publish_every=100, checkpoint_every=100,
+        checkpoint_dir=str(ckpt_dir))))
+    assert trainer.bag_rows == 200
+    feeder = graph.node("feeder")
+    pub = feeder.create_publisher(Float32MultiArray, "cq2l/transitions", TRANSITIONS_QOS)
+    assert graph.spin_until(lambda: pub.get_subscription_count() > 0)
+    graph.spin_for(0.3)
+    assert trainer.learner.updates == 0  # 200 < min_transitions: waiting for live data
+    rows = make_transitions(100, seed=3).to_rows()
+    pub.publish(serialize_float32_multiarray_cdr(rows[:60]))
+    for i in range(60, 100):
+        pub.publish(serialize_float32_multiarray_cdr(rows[i : i + 1]))
+    bad = rows[:2].copy()
+    bad[0, 0] = np.inf
+    pub.publish(serialize_float32_multiarray_cdr(bad))
+    pub.publish(serialize_float32_multiarray_cdr(np.zeros((1, 10))))  # width for obs_dim 3
+    pub.publish(b"\x00\x01\x00\x00garbage")
+    assert graph.spin_until(lambda: trainer.finished and trainer.messages_received == 44, 30)
+    assert trainer.rows_received == 100 and trainer.rejected == 3
+    assert len(trainer.dataset) == 300
+    assert trainer.learner.updates == 300
+    # A subscriber that comes late still gets the model (transient_local).
+    models = []
+    late = graph.node("late")
+    late.create_subscription(String, "cq2l/policy_model", lambda m: models.append(m.data), MODEL_QOS)
+    assert graph.spin_until(lambda: models)
+    assert Checkpoint.from_json(models[-1]).metadata["updates"] == 300
+    saved = Checkpoint.load(ckpt_dir / "checkpoint.json")
+    assert saved.metadata["updates"] == 300 and saved.training_state is not None
+    # Resume: a new trainer continues from the checkpoint, Adam state included.
+    resumed = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=1, max_updates=350, checkpoint_dir=str(ckpt_dir), resume=True)))
+    assert resumed.learner.updates == 300
+    assert resumed.learner.optimizers["A"].t == trainer.learner.optimizers["A"].t
+    assert graph.spin_until(lambda: resumed.finished, 30)
+    assert Checkpoint.load(ckpt_dir / "checkpoint.json").metadata["updates"] == 350
+
+
+def test_trainer_rejects_a_bad_bag_at_start(graph, tmp_path):
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(50))
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[:300])
+    with pytest.raises(ValueError, match="parameter bags: .*bag"):
+        TrainerNode(context=graph.context, parameter_overrides=params(bags=[str(bag)]))
+    with pytest.raises(ValueError, match="unknown environment"):
+        TrainerNode(context=graph.context, parameter_overrides=params(env_id="Pong-v5"))
+
+
+def test_bridge_evaluates_through_the_policy_and_publishes_transitions(graph, tmp_path):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    graph.add(PolicyNode(context=graph.context, parameter_overrides=params(checkpoint=str(ckpt))))
+    rows = []
+    listener = graph.node("listener")
+    listener.create_subscription(Float32MultiArray, "cq2l/transitions", lambda m: rows.append(list(m.data)),
+                                 TRANSITIONS_QOS)
+    summary_file = tmp_path / "summary.json"
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        episodes=2, timeout=0.5, summary_file=str(summary_file))))
+    assert graph.spin_until(lambda: bridge.done.done(), 60)
+    graph.spin_for(0.3)
+    summary = json.loads(summary_file.read_text())
+    assert summary["episodes"] == 2 and summary["missing_answers"] == 0
+    assert summary["answers"] == summary["steps"] == len(rows)
+    # The same episodes played directly with the policy give the same returns.
+    from cq2l_ros.evaluation import evaluate_policy
+
+    policy = GreedyPolicy(Checkpoint.load(ckpt))
+    direct = evaluate_policy(lambda o: int(policy.act(o.astype(np.float32).astype(float))), "CartPole-v0", 2, 0)
+    assert summary["returns"] == direct.returns
+    assert summary["latency_p50_ms"] > 0
+
+
+def test_bridge_reports_a_missing_policy(graph):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        episodes=1, timeout=0.1, startup_timeout=0.5)))
+    assert graph.spin_until(lambda: bridge.done.done(), 10)
+    assert bridge.exit_code == 1 and bridge.summary()["episodes"] == 0
+
+
+def test_record_play_train_round_trip(graph, tmp_path):
+    from cq2l_ros.nodes.bag_player_node import BagPlayerNode
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    out = tmp_path / "recorded"
+    recorder = graph.add(BagRecorderNode(context=graph.context, parameter_overrides=params(
+        output=str(out), storage="sqlite3")))
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(mode="random", episodes=5)))
+    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    steps = bridge.steps
+    assert graph.spin_until(lambda: recorder.writer is not None and recorder.writer.rows == steps, 10)
+    recorder.on_shutdown()
+    contents = read_bag(out, 4, 2)
+    assert len(contents.transitions) == steps and contents.storage == "sqlite3"
+    assert len(contents.transitions.episode_bounds()) == 5
+    # Play it (as fast as the trainer takes it) into a trainer.
+    trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        min_transitions=steps, max_updates=50)))
+    player = graph.add(BagPlayerNode(context=graph.context, parameter_overrides=params(bag=str(out), chunk=7)))
+    assert graph.spin_until(lambda: player.done.done(), 30)
+    assert graph.spin_until(lambda: trainer.finished, 30)
+    assert trainer.rows_received == steps and trainer.rejected == 0
+    np.testing.assert_array_equal(trainer.dataset.transitions().to_rows(), contents.transitions.to_rows())
+
+
+def test_player_refuses_a_corrupt_bag(graph, tmp_path):
+    from cq2l_ros.nodes.bag_player_node import BagPlayerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(500))
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[:-2000])
+    with pytest.raises(ValueError, match="bag"):
+        BagPlayerNode(context=graph.context, parameter_overrides=params(bag=str(bag)))
