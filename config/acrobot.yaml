@@ -15,7 +15,7 @@ trainer_node:
     checkpoint_dir: ""       # e.g. /tmp/cq2l_ckpt; "" disables checkpoints
     checkpoint_every: 1000
     resume: false
-    update_slice: 0.02
+    update_slice: 0.002       # short slices: the executor takes one message between two
     diagnostics_period: 1.0
 
 policy_node:

@@ -40,16 +40,32 @@ def behavior_learner_config(env_id: str, seed: int = 0) -> LearnerConfig:
     )
 
 
+def energy_pumping(obs: np.ndarray) -> int:
+    """MountainCar heuristic: push in the direction of the velocity (reaches the goal in
+    about 100-120 steps from any start, where epsilon-greedy DQN data never does).
+    """
+    return 2 if obs[1] >= 0 else 0
+
+
+#: Scripted behaviours by name, for the environments where a DQN's data is useless.
+HEURISTICS: dict[str, tuple[str, Callable[[np.ndarray], int]]] = {
+    "energy": ("MountainCar-v0", energy_pumping),
+}
+
+
 def run_online(
     learner: Learner | None,
     env_id: str,
     config: OnlineConfig,
     progress: Callable[[int, int], None] | None = None,
+    act: Callable[[np.ndarray], int] | None = None,
 ) -> Transitions:
-    """Interact for ``config.steps`` steps, epsilon-greedy over ``learner`` (uniform random
-    actions when ``learner`` is None), updating it from its replay buffer; returns every
-    transition experienced, in order.
+    """Interact for ``config.steps`` steps, epsilon-greedy over ``learner`` (or over the fixed
+    policy ``act``; uniform random actions when both are None), updating the learner from its
+    replay buffer; returns every transition experienced, in order.
     """
+    if learner is not None:
+        act = learner.act
     spec = env_spec(env_id)
     rng = np.random.default_rng(config.seed)
     env = make_env(env_id)

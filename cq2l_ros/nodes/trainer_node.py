@@ -57,7 +57,7 @@ class TrainerNode(Node):
         ckpt_dir = declare(self, "checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)")
         self.checkpoint_every = declare(self, "checkpoint_every", 1000, "updates between checkpoints", minimum=1)
         resume = declare(self, "resume", False, "continue from checkpoint_dir/checkpoint.json if present")
-        self.slice_s = declare(self, "update_slice", 0.02, "seconds of updates per timer tick", minimum=0.001)
+        self.slice_s = declare(self, "update_slice", 0.002, "seconds of updates per timer tick (the executor takes one message per tick)", minimum=0.0005)
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
 
         if env_id not in ENVS:

@@ -1,0 +1,70 @@
+"""The cq2l command: exit codes, one-line errors, and the train -> evaluate path."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from cq2l_ros.cli import main
+from cq2l_ros.data.bags import write_bag
+from test_bags import make_transitions
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cq2l_ros.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_help_for_every_command():
+    for command in ("collect", "info", "train", "evaluate", "bench", "demo"):
+        result = run_cli(command, "--help")
+        assert result.returncode == 0 and "usage: cq2l " + command in result.stdout
+
+
+def test_bad_bag_is_a_one_line_error_with_exit_2(tmp_path, capsys):
+    bag = write_bag(tmp_path / "bag", make_transitions(50))
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[:200])
+    assert main(["train", str(bag), "--env", "CartPole-v0", "--steps", "10", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l train: error:") and str(bag) in err and "\n" not in err
+    assert main(["info", str(tmp_path / "missing")]) == 2
+    assert "no such bag" in capsys.readouterr().err
+    wide = write_bag(tmp_path / "wide", make_transitions(20, obs_dim=6))
+    assert main(["train", str(wide), "--env", "CartPole-v0", "--out", str(tmp_path / "o2")]) == 2
+    assert "obs_dim 4" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "none.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_collect_train_evaluate(tmp_path, capsys):
+    bag = tmp_path / "data"
+    assert main(["collect", "--env", "CartPole-v0", "--steps", "300", "--policy", "random", "--seed", "3",
+                 "--storage", "sqlite3", "--out", str(bag), "--json", "--quiet"]) == 0
+    meta = json.loads(capsys.readouterr().out)
+    assert meta["steps"] == 300 and meta["storage"] == "sqlite3" and meta["seed"] == 3
+    out = tmp_path / "run"
+    assert main(["train", str(bag), "--steps", "40", "--eval-every", "20", "--eval-episodes", "2", "--out", str(out),
+                 "--episodes", "5", "--json", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["updates"] == 40 and summary["env_id"] == "CartPole-v0"
+    assert "first 5 episodes" in summary["dataset"]
+    lines = (out / "curve.csv").read_text().splitlines()
+    assert lines[0].startswith("step,mean_return") and [ln.split(",")[0] for ln in lines[1:]] == ["20", "40"]
+    # Resume to 60 updates, then evaluate the checkpoint.
+    assert main(["train", str(bag), "--steps", "60", "--eval-every", "20", "--eval-episodes", "2", "--out", str(out),
+                 "--resume", "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["updates"] == 60
+    assert main(["evaluate", str(out / "checkpoint.json"), "--episodes", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result["returns"]) == 2 and np.isfinite(result["mean_return"])
+
+
+def test_energy_behaviour_reaches_the_mountaincar_goal():
+    from cq2l_ros.behavior import collect_dataset
+
+    data, meta = collect_dataset("MountainCar-v0", 2000, "energy", seed=0)
+    returns = data.episode_returns()
+    assert meta["episodes"] >= 5 and np.max(returns[:-1]) > -200  # some episode reached the goal
