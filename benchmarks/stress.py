@@ -234,11 +234,11 @@ def part_b(kills: int, tmp: Path) -> dict:
                          f"checkpoint_every:={interval}", "resume:=true", "subscribe:=false", log=log)
         resumed_at = Checkpoint.load(path).metadata["updates"] if path.exists() else 0
         if k == kills:
-            c.spin_until(lambda: c.stat("trainer", "updates") > resumed_at, 60)
+            c.spin_until(lambda r=resumed_at: c.stat("trainer", "updates") > r, 60)
             proc.send_signal(signal.SIGTERM)
             events.append({"final_sigterm_exit": proc.wait(30)})
             break
-        c.spin_until(lambda: c.stat("trainer", "updates") > resumed_at, 60)
+        c.spin_until(lambda r=resumed_at: c.stat("trainer", "updates") > r, 60)
         delay = float(rng.uniform(1.0, 4.0))
         end = time.monotonic() + delay
         last_seen = 0

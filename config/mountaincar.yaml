@@ -15,6 +15,7 @@ trainer_node:
     checkpoint_dir: ""       # e.g. /tmp/cq2l_ckpt; "" disables checkpoints
     checkpoint_every: 1000
     resume: false
+    lr_schedule: linear      # constant (the paper) | linear decay to 0 at max_updates
     update_slice: 0.002       # short slices: the executor takes one message between two
     diagnostics_period: 1.0
 

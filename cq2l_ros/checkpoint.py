@@ -262,7 +262,8 @@ class GreedyPolicy:
 
     def q_values(self, obs: np.ndarray, shots: int = 0, rng: np.random.Generator | None = None) -> np.ndarray:
         """Mean Q-values of one observation ``(D,)`` -> ``(A,)``, or of a batch; with ``shots``
-        each circuit is read out from that many measurements instead of exactly."""
+        each circuit is read out from that many measurements instead of exactly.
+        """
         if shots > 0:
             rng = rng if rng is not None else np.random.default_rng()
             values = [q.sampled_q_values(obs, shots, rng) for q in self.members]

@@ -190,6 +190,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides = {
             "env_id": env_id, "seed": args.seed, "alpha": args.alpha, "gamma": args.gamma,
             "batch_size": args.batch_size, "n_layers": args.layers, "encoding": args.encoding,
+            "lr_schedule": args.lr_schedule, "schedule_steps": args.steps,
         }
         try:
             learner = Learner(make_config(args.learner, **overrides))
@@ -309,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="batch size (default 16)")
     p.add_argument("--layers", type=int, help="circuit layers (default: the environment's, 5)")
     p.add_argument("--encoding", choices=["linear", "arctan"], help="encoding RX(lam*s) or RX(arctan(lam*s))")
+    p.add_argument("--lr-schedule", choices=["constant", "linear"], default="linear",
+                   help="learning rates constant (the paper) or decayed linearly to 0 at --steps (default linear)")
     p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations (default 1000)")
     p.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation (default 10)")
     p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints (default 1000)")

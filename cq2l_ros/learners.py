@@ -44,6 +44,11 @@ class LearnerConfig:
     huber_delta: float = 1.0
     target_update_interval: int = 100  # only without double_q
     mlp_hidden: tuple[int, ...] = (5, 5)  # only for qfunction="mlp"
+    # Learning-rate schedule: "constant" (the paper) or "linear" decay to lr_final_fraction
+    # of every rate at schedule_steps updates (steadier final policies; see README).
+    lr_schedule: str = "constant"
+    schedule_steps: int = 30_000
+    lr_final_fraction: float = 0.0
     learning_rates: dict[str, float] = field(default_factory=default_learning_rates)
     seed: int = 0
 
@@ -158,6 +163,8 @@ class Learner:
             else:
                 networks = {"online": first, "target": first.copy()}
         self.networks = networks
+        if config.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {config.lr_schedule!r}")
         trained = ["A", "B"] if config.double_q else ["online"]
         self.optimizers = {name: Adam(networks[name], config.learning_rates) for name in trained}
         self.updates = 0
@@ -182,6 +189,14 @@ class Learner:
         """Greedy action for one observation."""
         return int(np.argmax(self.q_values(obs)))
 
+    def lr_scale(self) -> float:
+        """The schedule's factor on every learning rate at the current update."""
+        cfg = self.config
+        if cfg.lr_schedule == "constant":
+            return 1.0
+        progress = min(1.0, self.updates / max(1, cfg.schedule_steps))
+        return 1.0 - (1.0 - cfg.lr_final_fraction) * progress
+
     def update(self, batch: Transitions) -> UpdateStats:
         """One gradient step on ``batch``."""
         cfg = self.config
@@ -203,7 +218,7 @@ class Learner:
         td_loss, gap, dq = cq2l_loss_and_grad(q_s, batch.actions, targets, cfg.alpha, cfg.huber_delta)
         if cfg.double_q:  # no gradient flows through the s' half of the joint pass
             dq = np.concatenate([dq, np.zeros_like(dq)])
-        self.optimizers[x_name].step(x.backward(cache, dq))
+        self.optimizers[x_name].step(x.backward(cache, dq), self.lr_scale())
         self.updates += 1
         if not cfg.double_q and self.updates % cfg.target_update_interval == 0:
             self.networks["target"].set_params(self.networks["online"].params)

@@ -34,8 +34,10 @@ class Adam:
         self.v = {k: np.zeros_like(v) for k, v in qfunction.params.items()}
         self.t = 0
 
-    def step(self, grads: dict[str, np.ndarray]) -> None:
-        """One descent step on ``grads`` (gradients of the loss to minimise)."""
+    def step(self, grads: dict[str, np.ndarray], lr_scale: float = 1.0) -> None:
+        """One descent step on ``grads`` (gradients of the loss to minimise), every learning
+        rate multiplied by ``lr_scale`` (for schedules).
+        """
         self.t += 1
         b1, b2 = self.betas
         c1, c2 = 1.0 - b1**self.t, 1.0 - b2**self.t
@@ -46,7 +48,7 @@ class Adam:
             m += (1.0 - b1) * g
             v *= b2
             v += (1.0 - b2) * g * g
-            param -= self.rates[name] * (m / c1) / (np.sqrt(v / c2) + self.eps)
+            param -= lr_scale * self.rates[name] * (m / c1) / (np.sqrt(v / c2) + self.eps)
 
     def state(self) -> dict[str, Any]:
         """Moments and step count, for checkpoints."""

@@ -119,6 +119,8 @@ def run_online_vqdqn(job: dict) -> dict:
 
 
 def offline_job(group, env_id, learner, seed, steps, eval_every, name=None, **overrides):
+    # Every learner gets the same linear learning-rate decay to 0 at the last update.
+    overrides = {"lr_schedule": "linear", "schedule_steps": steps, **overrides}
     name = name or f"{learner}_s{seed}"
     return {
         "kind": "offline", "group": group, "env_id": env_id, "learner": learner, "seed": seed, "steps": steps,

@@ -7,10 +7,10 @@ import subprocess
 import sys
 
 import numpy as np
+from test_bags import make_transitions
 
 from cq2l_ros.cli import main
 from cq2l_ros.data.bags import write_bag
-from test_bags import make_transitions
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

@@ -7,15 +7,15 @@ import json
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
+from rosutil import Graph
 from std_msgs.msg import Float32MultiArray, Int32, String
+from test_bags import make_transitions
 
 from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
 from cq2l_ros.data.bags import read_bag, write_bag
 from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
 from cq2l_ros.learners import Learner, make_config
 from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, TRANSITIONS_QOS, float_array_msg
-from test_bags import make_transitions
-from rosutil import Graph
 
 
 @pytest.fixture
@@ -65,7 +65,8 @@ def test_policy_answers_valid_and_ignores_invalid_observations(graph, tmp_path):
         client.send([])
         client.obs_pub.publish(bad_raw[len(client.actions) % 3])
         client.send(obs)
-        graph.spin_until(lambda n=len(client.actions): len(client.actions) > n, 5)
+        answered = len(client.actions)
+        graph.spin_until(lambda n=answered: len(client.actions) > n, 5)
     assert graph.spin_until(lambda: len(client.q_values) == 3)
     graph.spin_for(0.3)
     assert client.actions == [int(reference.act(np.array(o, np.float32).astype(float))) for o in good]

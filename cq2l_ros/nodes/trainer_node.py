@@ -57,7 +57,10 @@ class TrainerNode(Node):
         ckpt_dir = declare(self, "checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)")
         self.checkpoint_every = declare(self, "checkpoint_every", 1000, "updates between checkpoints", minimum=1)
         resume = declare(self, "resume", False, "continue from checkpoint_dir/checkpoint.json if present")
-        self.slice_s = declare(self, "update_slice", 0.002, "seconds of updates per timer tick (the executor takes one message per tick)", minimum=0.0005)
+        schedule = declare(self, "lr_schedule", "linear",
+                           "constant, or linear decay to 0 at max_updates (constant when max_updates is 0)")
+        self.slice_s = declare(self, "update_slice", 0.002,
+                               "seconds of updates per timer tick (one message is taken between ticks)", minimum=0.0005)
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
 
         if env_id not in ENVS:
@@ -66,7 +69,11 @@ class TrainerNode(Node):
             raise ValueError(f"parameter learner: unknown learner {learner_name!r}; known: {', '.join(PRESETS)}")
         self.spec = env_spec(env_id)
         self.checkpoint_path = Path(ckpt_dir) / CHECKPOINT_NAME if ckpt_dir else None
-        self.learner = self._make_learner(env_id, learner_name, alpha, seed, batch_size, gamma, resume)
+        if schedule not in ("constant", "linear"):
+            raise ValueError(f"parameter lr_schedule: must be constant or linear, got {schedule!r}")
+        if not self.max_updates:
+            schedule = "constant"
+        self.learner = self._make_learner(env_id, learner_name, alpha, seed, batch_size, gamma, resume, schedule)
         self.dataset = ReplayBuffer(self.spec.obs_dim, capacity)
         self.bag_rows = 0
         if bags:
@@ -101,7 +108,7 @@ class TrainerNode(Node):
             f"{self.learner.updates} updates so far, max_updates={self.max_updates or 'none'}"
         )
 
-    def _make_learner(self, env_id, name, alpha, seed, batch_size, gamma, resume) -> Learner:
+    def _make_learner(self, env_id, name, alpha, seed, batch_size, gamma, resume, schedule) -> Learner:
         if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
             try:
                 learner = Learner.from_checkpoint(Checkpoint.load(self.checkpoint_path))
@@ -112,7 +119,8 @@ class TrainerNode(Node):
             self.get_logger().info(f"resumed from {self.checkpoint_path} at {learner.updates} updates")
             return learner
         overrides = {"env_id": env_id, "seed": seed, "batch_size": batch_size, "gamma": gamma,
-                     "alpha": alpha if alpha >= 0 else None}
+                     "alpha": alpha if alpha >= 0 else None, "lr_schedule": schedule,
+                     "schedule_steps": self.max_updates or 1}
         return Learner(make_config(name, **overrides))
 
     # ---- data --------------------------------------------------------------------------

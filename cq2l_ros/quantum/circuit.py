@@ -209,7 +209,8 @@ class ReuploadingCircuit:
         self, var_angles: np.ndarray, enc_angles: np.ndarray, shots: int, rng: np.random.Generator
     ) -> np.ndarray:
         """Expectations estimated from ``shots`` computational-basis measurements per sample,
-        as a QPU reports them (all observables are Z products, so one setting serves all)."""
+        as a QPU reports them (all observables are Z products, so one setting serves all).
+        """
         state, _ = self._evolve(var_angles, enc_angles, keep=False)
         probs = self.probabilities_of(state)
         probs = probs / probs.sum(axis=1, keepdims=True)
