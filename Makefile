@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(BIN)/cq2l demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check cq2l_ros test benchmarks scripts setup.py
+	$(BIN)/ruff check cq2l_ros test benchmarks scripts launch setup.py
 
 test: lint
 	$(BIN)/python -m pytest -q

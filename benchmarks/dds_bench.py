@@ -114,21 +114,26 @@ def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: fl
                         "p90_ms": float(np.percentile(arr, 90)), "p99_ms": float(np.percentile(arr, 99))}
     result["p50_ratio"] = result["policy"]["p50_ms"] / result["echo"]["p50_ms"]
     result["p99_ratio"] = result["policy"]["p99_ms"] / result["echo"]["p99_ms"]
-    # Sustained stream: 1 kHz for stream_seconds, every observation must be answered.
+    # Sustained stream: a 1 kHz timer publishes; every observation must be answered.
     c = clients["policy"]
     start_answers = c.answers
-    sent = 0
+    sent = [0]
+
+    def tick() -> None:
+        c.pub.publish(msgs[sent[0] % 64])
+        sent[0] += 1
+
+    timer = node.create_timer(0.001, tick)
     start = time.perf_counter()
     while time.perf_counter() - start < stream_seconds:
-        target = int((time.perf_counter() - start) * 1000)
-        while sent < target:
-            c.pub.publish(msgs[sent % 64])
-            sent += 1
-        executor.spin_once(timeout_sec=0.0005)
+        executor.spin_once(timeout_sec=0.01)
+    timer.cancel()
+    elapsed = time.perf_counter() - start
+    sent = sent[0]
     drain = time.perf_counter() + 5
     while c.answers - start_answers < sent and time.perf_counter() < drain:
         executor.spin_once(timeout_sec=0.01)
-    result["stream"] = {"rate_hz": sent / stream_seconds, "seconds": stream_seconds, "sent": sent,
+    result["stream"] = {"rate_hz": sent / elapsed, "seconds": elapsed, "sent": sent,
                         "answered": c.answers - start_answers, "lost": sent - (c.answers - start_answers)}
     for p in (policy, echo):
         stop(p)
@@ -153,10 +158,9 @@ def bench_ingest(rows_total: int, rows_per_message: int) -> dict:
         time.sleep(0.05)
     time.sleep(0.5)
     start = time.perf_counter()
-    for i in range(0, len(payloads), 20):
-        for raw in payloads[i : i + 20]:
-            pub.publish(raw)
-        pub.wait_for_all_acked(Duration(seconds=30))
+    for raw in payloads:  # keep-all reliable on both ends: nothing is overwritten
+        pub.publish(raw)
+    pub.wait_for_all_acked(Duration(seconds=60))
     publish_s = time.perf_counter() - start
     out, _ = proc.communicate(timeout=120)
     node.destroy_node()
@@ -179,19 +183,23 @@ def bench_ingest(rows_total: int, rows_per_message: int) -> dict:
 # The receiving trainer runs in its own process; it reports when it has all rows.
 INGEST_TRAINER = r"""
 import json, sys, time, rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from cq2l_ros.nodes.trainer_node import TrainerNode
 want = int(sys.argv[1])
 rclpy.init()
 node = TrainerNode(parameter_overrides=[Parameter("min_transitions", value=1000)])  # trains while ingesting
+executor = SingleThreadedExecutor()  # one executor throughout, as rclpy.spin uses
+executor.add_node(node)
 first = None
 deadline = time.monotonic() + 90
 while node.rows_received < want and time.monotonic() < deadline:
-    rclpy.spin_once(node, timeout_sec=0.01)
+    executor.spin_once(timeout_sec=0.01)
     if first is None and node.rows_received:
         first = start = time.perf_counter()
 end = time.perf_counter()
 print(json.dumps({"rows_received": node.rows_received, "rejected": node.rejected,
+                  "updates_while_ingesting": node.learner.updates,
                   "receive_seconds": end - start if first else float("nan")}))
 node.destroy_node()
 rclpy.shutdown()

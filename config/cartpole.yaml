@@ -54,4 +54,4 @@ bag_player_node:
     rate: 0.0                # 0: as fast as subscribers take it, without loss
     chunk: 50
     wait_for_subscribers: 1
-    ack_timeout: 30.0
+    ack_timeout: 60.0

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from cq2l_ros.qfunctions import QFunction, build_qfunction
+from cq2l_ros.qfunctions import QFunction, QuantumEnsemble, QuantumQ, build_qfunction
 from cq2l_ros.quantum import FINAL_GATES, LAYER_GATES
 
 FORMAT = "cq2l_ros.checkpoint"
@@ -259,6 +259,8 @@ class GreedyPolicy:
         self.checkpoint = checkpoint
         self.obs_dim = self.members[0].obs_dim
         self.n_actions = self.members[0].n_actions
+        # Quantum members are served together (same values, fewer numpy calls per answer).
+        self._fused = QuantumEnsemble(self.members) if all(isinstance(m, QuantumQ) for m in self.members) else None
 
     def q_values(self, obs: np.ndarray, shots: int = 0, rng: np.random.Generator | None = None) -> np.ndarray:
         """Mean Q-values of one observation ``(D,)`` -> ``(A,)``, or of a batch; with ``shots``
@@ -267,6 +269,8 @@ class GreedyPolicy:
         if shots > 0:
             rng = rng if rng is not None else np.random.default_rng()
             values = [q.sampled_q_values(obs, shots, rng) for q in self.members]
+        elif self._fused is not None and np.ndim(obs) == 1 and np.shape(obs)[0] == self.obs_dim:
+            return self._fused.q_values(obs)
         else:
             values = [q.q_values(obs) for q in self.members]
         return values[0] if len(values) == 1 else np.mean(values, axis=0)

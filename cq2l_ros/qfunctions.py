@@ -365,3 +365,44 @@ def make_qfunction(kind: str, env_id: str, seed: int = 0, n_layers: int | None =
     if kind == "mlp":
         return MLPQ.for_env(env_id, seed=seed)
     raise ValueError(f"unknown Q-function kind {kind!r}; known: quantum, single_qubit, mlp")
+
+
+class QuantumEnsemble:
+    """The mean Q-values of several ``QuantumQ`` of one architecture, evaluated together.
+
+    For serving a fixed policy: each layer's unitaries are folded into one ``N x N`` matrix
+    per member once, and all members advance in one stacked product per layer, so one
+    observation costs about half the numpy calls of evaluating the members one by one.
+    """
+
+    def __init__(self, members: list[QuantumQ]) -> None:
+        first_arch = members[0].architecture()
+        if any(m.architecture() != first_arch for m in members):
+            raise ValueError("ensemble members must share one architecture")
+        circuit = members[0].circuit
+        firsts, folded = [], []
+        for member in members:
+            _, krons, first = member.circuit._layers(member.params["phi"])
+            layer_ops = krons[1:].copy()  # layers 1..L
+            layer_ops[:-1] = circuit._g[None] @ layer_ops[:-1]
+            folded.append(np.swapaxes(layer_ops, 1, 2))  # row states: state @ K^T
+            firsts.append(first)
+        self._first = np.stack(firsts)  # (M, N)
+        self._ops = np.ascontiguousarray(np.stack(folded, axis=1))  # (L, M, N, N)
+        self._lam = np.stack([m.params["lam"] for m in members])  # (M, L, n)
+        self._nu = np.stack([m.params["nu"] for m in members])  # (M, A)
+        self._z, self._obs = circuit._z, circuit._obs
+        self._arctan = members[0].encoding == "arctan"
+        self.obs_dim, self.n_actions = members[0].obs_dim, members[0].n_actions
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Mean Q-values ``(A,)`` of one observation ``(D,)``."""
+        angles = self._lam * np.asarray(obs, dtype=float)  # (M, L, n)
+        if self._arctan:
+            angles = np.arctan(angles)
+        phases = np.exp(-0.5j * (angles @ self._z))  # (M, L, N)
+        state = self._first
+        for layer, op in enumerate(self._ops):
+            state = np.matmul((phases[:, layer] * state)[:, None, :], op)[:, 0]
+        probs = state.real**2 + state.imag**2
+        return np.mean((probs @ self._obs) * self._nu, axis=0)

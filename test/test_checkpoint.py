@@ -112,3 +112,14 @@ def test_failed_write_keeps_the_old_file(tmp_path, checkpoint, monkeypatch):
         checkpoint.save(path)
     assert path.read_text() == before
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_served_policy_equals_the_mean_of_its_networks(checkpoint):
+    policy = GreedyPolicy(checkpoint)
+    members = checkpoint.qfunctions()
+    rng = np.random.default_rng(0)
+    for obs in rng.normal(size=(20, 4)):
+        expected = np.mean([members[n].q_values(obs) for n in checkpoint.policy], axis=0)
+        np.testing.assert_allclose(policy.q_values(obs), expected, rtol=1e-12, atol=1e-14)
+    batch = rng.normal(size=(5, 4))
+    np.testing.assert_allclose(policy.q_values(batch), np.mean([members[n].q_values(batch) for n in "AB"], axis=0))

@@ -2,9 +2,10 @@
 
 The whole bag is validated before the first message goes out, so a corrupt or truncated bag
 is an error and a non-zero exit with nothing published. ``rate`` > 0 paces messages at that
-many per second; ``rate`` = 0 plays as fast as the subscribers take it without loss: reliable
-keep-all QoS, and after every ``chunk`` messages the player waits until all subscribers have
-acknowledged them.
+many per second; ``rate`` = 0 plays as fast as the subscribers take it without loss: reliable keep-all
+QoS on both ends (samples wait in the reader's history, never overwritten), ``chunk``
+messages per timer tick, and at the end the player waits until every subscriber has
+acknowledged everything before it exits.
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ class BagPlayerNode(Node):
         super().__init__("bag_player_node", **kwargs)
         bag = declare(self, "bag", "", "bag folder or .mcap/.db3 file to play (required)")
         self.rate = declare(self, "rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0)
-        self.chunk = declare(self, "chunk", 50, "messages between acknowledgement waits when rate = 0", minimum=1)
+        self.chunk = declare(self, "chunk", 50, "messages per timer tick when rate = 0", minimum=1)
         self.wait_for = declare(self, "wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0)
-        self.ack_timeout = declare(self, "ack_timeout", 30.0, "seconds to wait for acknowledgements", minimum=0.1)
+        self.ack_timeout = declare(self, "ack_timeout", 60.0, "seconds to wait for the final acknowledgements",
+                                   minimum=0.1)
         if not bag:
             raise ValueError("parameter bag: a bag is required")
         try:
@@ -61,14 +63,12 @@ class BagPlayerNode(Node):
             for raw in self.messages[self.sent : end]:
                 self.pub.publish(raw)
             self.sent = end
-            if not self.pub.wait_for_all_acked(Duration(seconds=self.ack_timeout)):
-                self.get_logger().error("subscribers did not acknowledge in time; stopping")
-                self.exit_code = 1
-                self._finish()
-                return
         if self.sent >= len(self.messages):
-            if self.rate > 0:
-                self.pub.wait_for_all_acked(Duration(seconds=self.ack_timeout))
+            # Keep-all reliable on both ends: nothing is overwritten, so waiting once for the
+            # subscribers' acknowledgements at the end is enough to know all was delivered.
+            if not self.pub.wait_for_all_acked(Duration(seconds=self.ack_timeout)):
+                self.get_logger().error("subscribers did not acknowledge everything in time")
+                self.exit_code = 1
             self._finish()
 
     def _finish(self) -> None:
