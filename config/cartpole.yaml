@@ -10,7 +10,7 @@ trainer_node:
     subscribe: true          # also learn from live cq2l/transitions
     capacity: 1000000
     min_transitions: 1000
-    max_updates: 20000          # 0: train until shut down
+    max_updates: 30000          # 0: train until shut down
     publish_every: 1000
     checkpoint_dir: ""       # e.g. /tmp/cq2l_ckpt; "" disables checkpoints
     checkpoint_every: 1000

@@ -198,6 +198,30 @@ def memory_growth(calls: int, env_id: str = "CartPole-v0") -> dict[str, Any]:
     return {"calls": calls, "traced_bytes_start": start, "traced_bytes_end": end, "growth_bytes": end - start}
 
 
+def bag_loading(rows: int = 100_000, repeats: int = 3) -> dict[str, Any]:
+    """Transitions per second that ``read_bag`` loads, per storage, one transition per
+    message (the natural stream from a robot) and 100 per message."""
+    import tempfile
+    from pathlib import Path
+
+    from cq2l_ros.data.bags import read_bag, write_bag
+
+    rng = np.random.default_rng(0)
+    batch = random_batch("CartPole-v0", rows, rng)
+    out: dict[str, Any] = {"rows": rows}
+    with tempfile.TemporaryDirectory() as tmp:
+        for storage in ("mcap", "sqlite3"):
+            for per_message in (1, 100):
+                path = write_bag(Path(tmp) / f"{storage}_{per_message}", batch, storage, {}, per_message)
+                times = []
+                for _ in range(repeats):
+                    start = time.perf_counter()
+                    read_bag(path, 4, 2)
+                    times.append(time.perf_counter() - start)
+                out[f"{storage}_{per_message}_per_message_rows_per_s"] = rows / float(np.median(times))
+    return out
+
+
 def run_bench(
     envs: list[str],
     pennylane: bool | None = None,
@@ -214,6 +238,8 @@ def run_bench(
     if memory_calls:
         progress(f"memory over {memory_calls} inferences")
         report["memory"] = memory_growth(memory_calls)
+    progress("bag loading")
+    report["loading"] = bag_loading(20_000 if quick else 100_000)
     return report
 
 
@@ -238,4 +264,9 @@ def format_report(report: dict[str, Any]) -> str:
     if "memory" in report:
         m = report["memory"]
         lines.append(f"memory: {m['growth_bytes']} bytes traced growth over {m['calls']} inferences")
+    if "loading" in report:
+        ld = report["loading"]
+        rates = ", ".join(f"{k.replace('_rows_per_s', '').replace('_', ' ')}: {v:,.0f}/s"
+                          for k, v in ld.items() if k.endswith("_per_s"))
+        lines.append(f"bag loading ({ld['rows']} transitions): {rates}")
     return "\n".join(lines)

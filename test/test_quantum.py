@@ -60,7 +60,8 @@ def dense_expectations(n, layers, observables, var, enc):
 
 @pytest.mark.parametrize(
     "n, layers, observables",
-    [(1, 1, [[0]]), (2, 2, [[0], [0, 1], [1]]), (3, 2, [[0, 2], [1]]), (4, 3, [[0, 1], [2, 3]]), (6, 2, [[0], [1], [2]])],
+    [(1, 1, [[0]]), (2, 2, [[0], [0, 1], [1]]), (3, 2, [[0, 2], [1]]), (4, 3, [[0, 1], [2, 3]]), (6, 2, [[0], [1], [2]]),
+     (8, 1, [[0, 7], [3]])],
 )
 def test_matches_dense_simulation(n, layers, observables):
     rng = np.random.default_rng(n * 10 + layers)
