@@ -3,7 +3,7 @@ trainer_node:
   ros__parameters:
     env_id: Acrobot-v1
     learner: cq2l            # cq2l | cq2l_d | cq2l_c | vqdqn | cql_mlp | cq2l_single
-    alpha: -1.0              # < 0: the learner's default (1.0 for cq2l)
+    alpha: -1.0              # < 0: the learner's default (0.25 for cq2l)
     seed: 0
     batch_size: 16
     gamma: 0.99

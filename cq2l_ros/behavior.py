@@ -106,25 +106,34 @@ def collect_dataset(
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Transitions, dict]:
     """An offline dataset: ``policy`` "dqn" (the behaviour agent trained online, epsilon-greedy),
-    "random", or a scripted heuristic of ``HEURISTICS`` (epsilon-greedy over it).
+    "random", a scripted heuristic of ``HEURISTICS``, or "checkpoint:PATH" (a trained policy);
+    the last two epsilon-greedy.
 
     Returns the transitions and the metadata to store with them.
     """
     act = None
-    if policy in HEURISTICS:
+    if policy.startswith("checkpoint:"):  # an expert: a trained policy, epsilon-greedy
+        from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+
+        expert = GreedyPolicy(Checkpoint.load(policy.split(":", 1)[1]))
+        if expert.obs_dim != env_spec(env_id).obs_dim or expert.n_actions != env_spec(env_id).n_actions:
+            raise ValueError(f"the checkpoint's model does not fit {env_id}")
+        act = expert.act
+    elif policy in HEURISTICS:
         heuristic_env, act = HEURISTICS[policy]
         if heuristic_env != env_id:
             raise ValueError(f"the {policy!r} behaviour is for {heuristic_env}, not {env_id}")
     elif policy not in ("dqn", "random"):
         raise ValueError(f"policy must be 'dqn', 'random' or one of {sorted(HEURISTICS)}, got {policy!r}")
     learner = Learner(behavior_learner_config(env_id, seed)) if policy == "dqn" else None
+    metadata_policy = "checkpoint" if policy.startswith("checkpoint:") else policy
     config = OnlineConfig(steps=steps, epsilon=epsilon, seed=seed)
     transitions = run_online(learner, env_id, config, progress, act)
     returns = transitions.episode_returns()
     metadata = {
         "env_id": env_id,
         "obs_dim": env_spec(env_id).obs_dim,
-        "behavior": policy,
+        "behavior": metadata_policy,
         "steps": steps,
         "epsilon": 1.0 if policy == "random" else epsilon,
         "seed": seed,
@@ -135,4 +144,6 @@ def collect_dataset(
     }
     if learner is not None:
         metadata["behavior_config"] = learner.config.to_dict()
+    if metadata_policy == "checkpoint":
+        metadata["behavior_checkpoint"] = policy.split(":", 1)[1]
     return transitions, metadata

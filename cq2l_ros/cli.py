@@ -73,10 +73,18 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise CliError(f"{out} exists already; choose another --out")
     if args.steps < 1:
         raise CliError("--steps must be >= 1")
+    policy = args.policy
+    if policy == "checkpoint":
+        if not args.checkpoint:
+            raise CliError("--policy checkpoint needs --checkpoint PATH")
+        policy = f"checkpoint:{args.checkpoint}"
     bar = Progress(f"collect {args.env}", args.steps, not args.quiet)
-    transitions, meta = collect_dataset(
-        args.env, args.steps, args.policy, args.seed, args.epsilon, lambda s, n: bar.update(s)
-    )
+    try:
+        transitions, meta = collect_dataset(
+            args.env, args.steps, policy, args.seed, args.epsilon, lambda s, n: bar.update(s)
+        )
+    except ValueError as err:  # includes CheckpointError
+        raise CliError(str(err)) from None
     write_bag(out, transitions, args.storage, meta, args.rows_per_message)
     meta["path"] = str(out)
     meta["storage"] = args.storage
@@ -284,8 +292,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="make an offline dataset bag with the behaviour agent or a random policy")
     _env_arg(p)
     p.add_argument("--steps", type=int, default=100_000, help="environment steps (default 100000)")
-    p.add_argument("--policy", choices=["dqn", "random", "energy"], default="dqn",
-                   help="behaviour: dqn (trained online), random, energy (MountainCar heuristic) (default dqn)")
+    p.add_argument("--policy", choices=["dqn", "random", "energy", "checkpoint"], default="dqn",
+                   help="behaviour: dqn (trained online), random, energy (MountainCar heuristic), "
+                   "checkpoint (an expert: --checkpoint, epsilon-greedy) (default dqn)")
+    p.add_argument("--checkpoint", help="the expert's checkpoint for --policy checkpoint")
     p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment (default 0)")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default mcap)")
@@ -305,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learner", default="cq2l", help="cq2l, cq2l_d, cq2l_c, vqdqn, cql_mlp, cq2l_single (default cq2l)")
     p.add_argument("--steps", type=int, default=20_000, help="total updates (default 20000)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation and sampling (default 0)")
-    p.add_argument("--alpha", type=float, help="conservative penalty weight (default: the learner's, 1.0)")
+    p.add_argument("--alpha", type=float, help="conservative penalty weight (default: the learner's, 0.25)")
     p.add_argument("--gamma", type=float, help="discount (default 0.99)")
     p.add_argument("--batch-size", type=int, help="batch size (default 16)")
     p.add_argument("--layers", type=int, help="circuit layers (default: the environment's, 5)")

@@ -38,7 +38,7 @@ class LearnerConfig:
     n_layers: int | None = None  # None: the environment table's (5)
     encoding: str = "linear"  # linear | arctan (Eq. 5)
     double_q: bool = True
-    alpha: float = 1.0  # conservative penalty weight; 0 disables it
+    alpha: float = 0.25  # conservative penalty weight (chosen by the sweep in the README); 0 disables it
     gamma: float = 0.99
     batch_size: int = 16
     huber_delta: float = 1.0

@@ -380,18 +380,12 @@ class QuantumEnsemble:
         if any(m.architecture() != first_arch for m in members):
             raise ValueError("ensemble members must share one architecture")
         circuit = members[0].circuit
-        firsts, folded = [], []
-        for member in members:
-            _, krons, first = member.circuit._layers(member.params["phi"])
-            layer_ops = krons[1:].copy()  # layers 1..L
-            layer_ops[:-1] = circuit._g[None] @ layer_ops[:-1]
-            folded.append(np.swapaxes(layer_ops, 1, 2))  # row states: state @ K^T
-            firsts.append(first)
+        firsts, folded = zip(*(m.circuit.serving_operators(m.params["phi"]) for m in members))
         self._first = np.stack(firsts)  # (M, N)
         self._ops = np.ascontiguousarray(np.stack(folded, axis=1))  # (L, M, N, N)
         self._lam = np.stack([m.params["lam"] for m in members])  # (M, L, n)
         self._nu = np.stack([m.params["nu"] for m in members])  # (M, A)
-        self._z, self._obs = circuit._z, circuit._obs
+        self._z, self._obs = circuit.z_signs, circuit.observable_signs
         self._arctan = members[0].encoding == "arctan"
         self.obs_dim, self.n_actions = members[0].obs_dim, members[0].n_actions
 

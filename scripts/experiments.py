@@ -6,7 +6,8 @@
 Datasets are made once under runs/datasets (the paper's d3rlpy recipe: a DQN behaviour agent
 with constant epsilon 0.3 trained online for 100,000 steps, every transition kept; for
 MountainCar-v0 the energy-pumping heuristic with epsilon 0.3, since DQN data never reaches the
-goal). Every run writes runs/experiments/<group>/<name>/{result.json,curve.csv}; finished runs
+goal; the "expert" group uses 20,000 steps of a trained CQ2L policy with epsilon 0.05).
+Every run writes runs/experiments/<group>/<name>/{result.json,curve.csv}; finished runs
 are skipped, so the script can be re-run after an interruption. The summary goes to
 runs/experiments/summary.{json,md}.
 """
@@ -53,6 +54,24 @@ def ensure_dataset(env_id: str) -> Path:
         write_bag(path, transitions, "mcap", meta)
         print(f"  {meta['episodes']} episodes, mean return {meta['mean_return']:.1f}", flush=True)
     return path
+
+
+EXPERT = RUNS / "experiments" / "cartpole" / "cq2l_s0" / "checkpoint.json"
+EXPERT_DATA = RUNS / "datasets" / "CartPole-v0_expert_eps0.05_20000_seed7"
+
+
+def ensure_expert_dataset() -> Path:
+    """Near-deterministic expert data: the cartpole group's CQ2L seed-0 policy, epsilon 0.05."""
+    from cq2l_ros.behavior import collect_dataset
+    from cq2l_ros.data.bags import write_bag
+
+    if not EXPERT_DATA.exists():
+        if not EXPERT.exists():
+            raise SystemExit(f"the expert group needs {EXPERT}: run --only cartpole first")
+        transitions, meta = collect_dataset("CartPole-v0", 20_000, f"checkpoint:{EXPERT}", seed=7, epsilon=0.05)
+        write_bag(EXPERT_DATA, transitions, "mcap", meta)
+        print(f"expert data: {meta['episodes']} episodes, mean return {meta['mean_return']:.1f}", flush=True)
+    return EXPERT_DATA
 
 
 def run_offline(job: dict) -> dict:
@@ -132,7 +151,7 @@ def offline_job(group, env_id, learner, seed, steps, eval_every, name=None, **ov
 def jobs_for(groups: list[str]) -> list[dict]:
     jobs = []
     if "alpha" in groups:  # the sweep that chose alpha (CartPole, 3 seeds)
-        for alpha in (0.25, 0.5, 1.0, 2.0, 4.0):
+        for alpha in (0.25, 0.5, 1.0, 2.0, 4.0):  # the default became 0.25 from this sweep
             for seed in (0, 1, 2):
                 jobs.append(offline_job("alpha", "CartPole-v0", "cq2l", seed, 30_000, 2000,
                                         name=f"cq2l_a{alpha}_s{seed}", alpha=alpha))
@@ -144,6 +163,12 @@ def jobs_for(groups: list[str]) -> list[dict]:
             jobs.append({"kind": "online", "group": "cartpole", "env_id": "CartPole-v0", "learner": "online_vqdqn",
                          "seed": seed, "steps": 300_000, "epsilon": 0.1, "eval_every_steps": 10_000,
                          "out": str(RUNS / "experiments" / "cartpole" / f"online_vqdqn_s{seed}")})
+    if "expert" in groups:  # narrow data, where the penalty matters (see README)
+        for learner in ("cq2l", "vqdqn", "cq2l_c", "cq2l_d"):
+            for seed in SEEDS:
+                job = offline_job("expert", "CartPole-v0", learner, seed, 20_000, 1000)
+                job["bag"] = str(EXPERT_DATA)
+                jobs.append(job)
     if "acrobot" in groups:
         for learner in ("cq2l", "vqdqn"):
             for seed in SEEDS:
@@ -181,16 +206,21 @@ def summarise(results: list[dict]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", nargs="+", default=["cartpole", "alpha", "acrobot", "mountaincar"],
-                        choices=["cartpole", "alpha", "acrobot", "mountaincar"], help="groups to run")
+    parser.add_argument("--only", nargs="+", default=["cartpole", "alpha", "acrobot", "mountaincar", "expert"],
+                        choices=["cartpole", "alpha", "acrobot", "mountaincar", "expert"],
+                        help="groups to run (expert needs cartpole's results)")
     parser.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     args = parser.parse_args()
-    jobs = jobs_for(args.only)
+    groups = [g for g in args.only if g != "expert"]
+    jobs = jobs_for(groups)
     for env_id in sorted({j["env_id"] for j in jobs if j["kind"] == "offline"}):
         ensure_dataset(env_id)
     started = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_job, jobs))
+        if "expert" in args.only:  # after cartpole: its CQ2L policy is the expert
+            ensure_expert_dataset()
+            results += list(pool.map(run_job, jobs_for(["expert"])))
     existing = []
     for path in sorted((RUNS / "experiments").glob("*/*/result.json")):
         existing.append(json.loads(path.read_text()))

@@ -124,8 +124,8 @@ def test_learns_the_exact_q_of_a_tiny_mdp():
 
 
 def test_presets_configure_the_ablations():
-    assert make_config("cq2l").double_q and make_config("cq2l").alpha == 1.0
-    assert not make_config("cq2l_d").double_q and make_config("cq2l_d").alpha == 1.0
+    assert make_config("cq2l").double_q and make_config("cq2l").alpha == 0.25
+    assert not make_config("cq2l_d").double_q and make_config("cq2l_d").alpha == 0.25
     assert make_config("cq2l_c").double_q and make_config("cq2l_c").alpha == 0.0
     assert not make_config("vqdqn").double_q and make_config("vqdqn").alpha == 0.0
     assert make_config("cql_mlp").qfunction == "mlp"

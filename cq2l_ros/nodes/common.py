@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cq2l_ros.data.codec import layout_dims, serialize_float32_multiarray_cdr
+from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
 
 #: Relative names: in the root namespace they resolve to the contract's /cq2l/... topics.
 TRANSITIONS_TOPIC = "cq2l/transitions"
@@ -132,5 +132,3 @@ def run(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
     return code
 
-
-__all__ = ["layout_dims", "run", "declare", "diagnostic_array"]

@@ -154,6 +154,24 @@ class ReuploadingCircuit:
         self._memo = (factors, krons, first)
         return self._memo
 
+    def serving_operators(self, var_angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(first state (N,), ops (L, N, N))`` with each layer's G and W folded into one
+        matrix, transposed for row states: for fixed parameters, one product per layer."""
+        _, krons, first = self._layers(var_angles)
+        ops = krons[1:].copy()
+        ops[:-1] = self._g[None] @ ops[:-1]
+        return first, np.swapaxes(ops, 1, 2)
+
+    @property
+    def z_signs(self) -> np.ndarray:
+        """Pauli-Z eigenvalue per qubit and basis state, ``(n, N)``."""
+        return self._z
+
+    @property
+    def observable_signs(self) -> np.ndarray:
+        """Diagonals of the observables, ``(N, A)``."""
+        return self._obs
+
     def _check_angles(self, var_angles: np.ndarray, enc_angles: np.ndarray) -> None:
         want = (self.n_layers + 1, self.n_qubits, 3)
         if var_angles.shape != want:
