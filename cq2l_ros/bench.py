@@ -200,7 +200,8 @@ def memory_growth(calls: int, env_id: str = "CartPole-v0") -> dict[str, Any]:
 
 def bag_loading(rows: int = 100_000, repeats: int = 3) -> dict[str, Any]:
     """Transitions per second that ``read_bag`` loads, per storage, one transition per
-    message (the natural stream from a robot) and 100 per message."""
+    message (the natural stream from a robot) and 100 per message.
+    """
     import tempfile
     from pathlib import Path
 

@@ -156,7 +156,8 @@ class ReuploadingCircuit:
 
     def serving_operators(self, var_angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(first state (N,), ops (L, N, N))`` with each layer's G and W folded into one
-        matrix, transposed for row states: for fixed parameters, one product per layer."""
+        matrix, transposed for row states: for fixed parameters, one product per layer.
+        """
         _, krons, first = self._layers(var_angles)
         ops = krons[1:].copy()
         ops[:-1] = self._g[None] @ ops[:-1]
