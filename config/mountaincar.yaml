@@ -16,7 +16,8 @@ trainer_node:
     checkpoint_every: 1000
     resume: false
     lr_schedule: linear      # constant (the paper) | linear decay to 0 at max_updates
-    update_slice: 0.002       # short slices: the executor takes one message between two
+    update_slice: 0.002      # seconds of updates per tick while transitions arrive
+    idle_update_slice: 0.02  # ... and while the topic is quiet
     diagnostics_period: 1.0
 
 policy_node:

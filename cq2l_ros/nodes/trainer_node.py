@@ -61,6 +61,8 @@ class TrainerNode(Node):
                            "constant, or linear decay to 0 at max_updates (constant when max_updates is 0)")
         self.slice_s = declare(self, "update_slice", 0.002,
                                "seconds of updates per timer tick (one message is taken between ticks)", minimum=0.0005)
+        self.idle_slice_s = declare(self, "idle_update_slice", 0.02,
+                                    "seconds of updates per tick while no transitions arrive", minimum=0.0005)
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
 
         if env_id not in ENVS:
@@ -94,6 +96,7 @@ class TrainerNode(Node):
         self._window = {"updates": 0, "time": time.perf_counter(), "td": 0.0, "gap": 0.0, "q": 0.0}
         self.last_stats = {"td_loss": float("nan"), "conservative_gap": float("nan"), "mean_q": float("nan")}
         self.update_seconds = 0.0
+        self._messages_at_last_slice = 0
 
         self.model_pub = self.create_publisher(String, MODEL_TOPIC, MODEL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
@@ -152,7 +155,12 @@ class TrainerNode(Node):
             return
         start = time.perf_counter()
         learner, batch_size, w = self.learner, self.learner.config.batch_size, self._window
-        while time.perf_counter() - start < self.slice_s:
+        # Short slices while messages arrive (one is taken between two slices), long ones
+        # when the topic is quiet (less executor overhead per update).
+        streaming = self.messages_received != self._messages_at_last_slice
+        self._messages_at_last_slice = self.messages_received
+        budget = self.slice_s if streaming else self.idle_slice_s
+        while time.perf_counter() - start < budget:
             stats = learner.update(self.dataset.sample(learner.rng, batch_size))
             w["updates"] += 1
             w["td"] += stats.td_loss
