@@ -75,7 +75,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cq2l_d": {"double_q": False},  # CQ2L/D: no double Q (online + target network)
     "cq2l_c": {"alpha": 0.0},  # CQ2L/C: no conservative penalty
     "vqdqn": {"double_q": False, "alpha": 0.0},  # offline VQ-DQN: neither
-    "cql_mlp": {"qfunction": "mlp"},  # classical CQL, 4-5-5-2 MLP on CartPole
+    # Classical CQL, 4-5-5-2 MLP on CartPole. An unbounded MLP diverges under the A/B
+    # update without a target network (Q ~ 1e4 after 30k updates), so, as in d3rlpy's
+    # DiscreteCQL, it learns against a target network, copied every 1000 updates.
+    "cql_mlp": {"qfunction": "mlp", "double_q": False, "target_update_interval": 1000},
     "cq2l_single": {"qfunction": "single_qubit"},  # single-qubit CQ2L
 }
 

@@ -134,7 +134,7 @@ def test_presets_configure_the_ablations():
     with pytest.raises(ValueError, match="unknown learner"):
         make_config("nope")
     learner = Learner(make_config("cql_mlp"))
-    assert isinstance(learner.networks["A"], MLPQ) and learner.networks["A"].num_parameters == 67
+    assert isinstance(learner.networks["online"], MLPQ) and learner.networks["online"].num_parameters == 67
 
 
 def test_target_network_is_copied_on_schedule():
