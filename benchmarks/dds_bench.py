@@ -31,6 +31,7 @@ import rclpy  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from std_msgs.msg import Float32MultiArray, Int32  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +64,10 @@ class RoundTrip:
         self.node, self.executor = node, executor
         self.pub = node.create_publisher(Float32MultiArray, f"{namespace}/observation", IO_QOS)
         self.answers = 0
-        node.create_subscription(Int32, f"{namespace}/action", self._on_action, IO_QOS)
+        # The client's own reader keeps up to 1000 answers: a user stack chooses its depth, and
+        # this one must not drop answers while the Python client is busy publishing.
+        node.create_subscription(Int32, f"{namespace}/action", self._on_action,
+                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
 
     def _on_action(self, _msg) -> None:
         self.answers += 1
@@ -82,9 +86,11 @@ class RoundTrip:
         return time.perf_counter() - start
 
 
-def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: float) -> dict:
+def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: float,
+                     policy_params: tuple[str, ...] = ()) -> dict:
+    extra = [arg for p in policy_params for arg in ("-p", p)]
     policy = subprocess.Popen([sys.executable, "-m", "cq2l_ros.nodes.policy_node", "--ros-args",
-                               "-p", f"checkpoint:={ckpt}", "-r", "__ns:=/bench_policy"],
+                               "-p", f"checkpoint:={ckpt}", *extra, "-r", "__ns:=/bench_policy"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     echo = spawn([str(ROOT / "benchmarks" / "echo_node.py")], "/bench_echo")
     node = rclpy.create_node("bench_client")

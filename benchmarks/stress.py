@@ -63,13 +63,15 @@ def bad_observations(rng: np.random.Generator, count: int) -> list[bytes | Float
         elif k == 2:
             out.append(float_array_msg([], "observation"))
         elif k == 3:
-            out.append(float_array_msg(np.zeros(100_000), "observation"))  # oversized
+            out.append(float_array_msg(np.zeros(20_000), "observation"))  # oversized: 5000x the 4 values
         elif k == 4:
             msg = float_array_msg([0.1, 0.2, 0.3, 0.4], "observation")
             msg.layout.dim[0].size = 7  # layout that does not describe the data
             out.append(msg)
         elif k == 5:
-            out.append(bytes(rng.integers(0, 256, size=int(rng.integers(0, 64)), dtype=np.uint8)))
+            # Random bytes, 1..63 of them. (A zero-length raw payload stalls Fast DDS's reliable
+            # stream for seconds: the node survives, but no typed publisher can send one.)
+            out.append(bytes(rng.integers(0, 256, size=int(rng.integers(1, 64)), dtype=np.uint8)))
         else:
             out.append(serialize_float32_multiarray_cdr(np.zeros((1, 4)))[: int(rng.integers(4, 30))])
     return out

@@ -3,7 +3,9 @@ trainer_node:
   ros__parameters:
     env_id: MountainCar-v0
     learner: cq2l            # cq2l | cq2l_d | cq2l_c | vqdqn | cql_mlp | cq2l_single
-    alpha: -1.0              # < 0: the learner's default (0.25 for cq2l)
+    alpha: 4.0               # tuned for this noisy dataset (README); < 0: the learner's default
+    encoding: linear         # linear RX(lam*s) (the paper's runs) | arctan RX(arctan(lam*s)) (Eq. 5)
+    lambda_init: data         # one (the paper) | data (1/std of each input over the dataset)
     seed: 0
     batch_size: 16
     gamma: 0.99

@@ -198,7 +198,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides = {
             "env_id": env_id, "seed": args.seed, "alpha": args.alpha, "gamma": args.gamma,
             "batch_size": args.batch_size, "n_layers": args.layers, "encoding": args.encoding,
-            "lr_schedule": args.lr_schedule, "schedule_steps": args.steps,
+            "lr_schedule": args.lr_schedule, "schedule_steps": args.steps, "lambda_init": args.lambda_init,
         }
         try:
             learner = Learner(make_config(args.learner, **overrides))
@@ -320,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="batch size (default 16)")
     p.add_argument("--layers", type=int, help="circuit layers (default: the environment's, 5)")
     p.add_argument("--encoding", choices=["linear", "arctan"], help="encoding RX(lam*s) or RX(arctan(lam*s))")
+    p.add_argument("--lambda-init", choices=["one", "data"], help="initial input scaling: 1 (the paper) or "
+                   "1/std of each input over the data (default one)")
     p.add_argument("--lr-schedule", choices=["constant", "linear"], default="linear",
                    help="learning rates constant (the paper) or decayed linearly to 0 at --steps (default linear)")
     p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations (default 1000)")

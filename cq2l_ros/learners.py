@@ -49,6 +49,9 @@ class LearnerConfig:
     lr_schedule: str = "constant"
     schedule_steps: int = 30_000
     lr_final_fraction: float = 0.0
+    # Initial input scaling lambda: "one" (the paper: lambda = 1) or "data" (lambda_q =
+    # 1 / std of input q over the dataset, so encoding angles start O(1) for any units).
+    lambda_init: str = "one"
     learning_rates: dict[str, float] = field(default_factory=default_learning_rates)
     seed: int = 0
 
@@ -166,6 +169,8 @@ class Learner:
             else:
                 networks = {"online": first, "target": first.copy()}
         self.networks = networks
+        if config.lambda_init not in ("one", "data"):
+            raise ValueError(f"lambda_init must be 'one' or 'data', got {config.lambda_init!r}")
         if config.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {config.lr_schedule!r}")
         trained = ["A", "B"] if config.double_q else ["online"]
@@ -191,6 +196,16 @@ class Learner:
     def act(self, obs: np.ndarray) -> int:
         """Greedy action for one observation."""
         return int(np.argmax(self.q_values(obs)))
+
+    def init_from_data(self, obs: np.ndarray) -> None:
+        """Apply ``lambda_init="data"`` before the first update (no-op otherwise)."""
+        if self.config.lambda_init != "data" or self.updates:
+            return
+        std = np.std(np.asarray(obs, dtype=float), axis=0)
+        scale = np.clip(1.0 / np.maximum(std, 1e-8), 0.1, 100.0)
+        for q in self.networks.values():
+            if "lam" in q.params:  # quantum circuits; an MLP has no input scaling
+                q.params["lam"][...] = scale[None, :]
 
     def lr_scale(self) -> float:
         """The schedule's factor on every learning rate at the current update."""

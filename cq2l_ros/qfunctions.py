@@ -370,9 +370,11 @@ def make_qfunction(kind: str, env_id: str, seed: int = 0, n_layers: int | None =
 class QuantumEnsemble:
     """The mean Q-values of several ``QuantumQ`` of one architecture, evaluated together.
 
-    For serving a fixed policy: each layer's unitaries are folded into one ``N x N`` matrix
-    per member once, and all members advance in one stacked product per layer, so one
-    observation costs about half the numpy calls of evaluating the members one by one.
+    For serving a fixed policy one observation at a time, where every numpy call counts:
+    each layer's unitaries are folded into one ``N x N`` matrix per member once; with the
+    linear encoding all encoding phases of all members come from one matrix-vector product
+    (their exponents are linear in s); all members advance in one stacked product per layer;
+    the readout scales and the mean over members are folded into one matrix.
     """
 
     def __init__(self, members: list[QuantumQ]) -> None:
@@ -380,23 +382,34 @@ class QuantumEnsemble:
         if any(m.architecture() != first_arch for m in members):
             raise ValueError("ensemble members must share one architecture")
         circuit = members[0].circuit
+        n_members, dim = len(members), circuit.dim
         firsts, folded = zip(*(m.circuit.serving_operators(m.params["phi"]) for m in members))
-        self._first = np.stack(firsts)  # (M, N)
+        self._first = np.stack(firsts)[:, None, :]  # (M, 1, N)
         self._ops = np.ascontiguousarray(np.stack(folded, axis=1))  # (L, M, N, N)
-        self._lam = np.stack([m.params["lam"] for m in members])  # (M, L, n)
-        self._nu = np.stack([m.params["nu"] for m in members])  # (M, A)
-        self._z, self._obs = circuit.z_signs, circuit.observable_signs
+        lam = np.stack([m.params["lam"] for m in members])  # (M, L, n)
+        self._lam = lam
+        self._z = circuit.z_signs  # (n, N)
+        # exponent[m, l, j] = -1/2 sum_q lam[m, l, q] s_q z[q, j]  =  s @ exponent_map
+        self._exponent_map = np.ascontiguousarray(
+            (-0.5 * lam[..., None] * self._z[None, None]).transpose(2, 1, 0, 3)  # (n, L, M, N)
+        ).reshape(circuit.n_qubits, -1)
+        nu = np.stack([m.params["nu"] for m in members])  # (M, A)
+        self._readout = (circuit.observable_signs[None] * nu[:, None, :] / n_members).reshape(n_members * dim, -1)
         self._arctan = members[0].encoding == "arctan"
+        self._shape = (circuit.n_layers, n_members, 1, dim)
         self.obs_dim, self.n_actions = members[0].obs_dim, members[0].n_actions
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Mean Q-values ``(A,)`` of one observation ``(D,)``."""
-        angles = self._lam * np.asarray(obs, dtype=float)  # (M, L, n)
+        obs = np.asarray(obs, dtype=float)
         if self._arctan:
-            angles = np.arctan(angles)
-        phases = np.exp(-0.5j * (angles @ self._z))  # (M, L, N)
+            angles = np.arctan(self._lam * obs)  # (M, L, n)
+            exponent = (-0.5 * (angles @ self._z)).transpose(1, 0, 2)
+        else:
+            exponent = obs @ self._exponent_map
+        phases = np.exp(1j * exponent).reshape(self._shape)  # (L, M, 1, N)
         state = self._first
-        for layer, op in enumerate(self._ops):
-            state = np.matmul((phases[:, layer] * state)[:, None, :], op)[:, 0]
-        probs = state.real**2 + state.imag**2
-        return np.mean((probs @ self._obs) * self._nu, axis=0)
+        for phase, op in zip(phases, self._ops):
+            state = np.matmul(phase * state, op)
+        probs = (state.conj() * state).real.reshape(1, -1)
+        return (probs @ self._readout)[0]

@@ -54,6 +54,7 @@ def train_offline(
     if len(dataset) == 0:
         raise ValueError("the dataset is empty")
     buffer = ReplayBuffer.of(dataset)
+    learner.init_from_data(dataset.obs)
     env_id = learner.config.env_id
     result = TrainResult(learner)
     started = time.perf_counter()

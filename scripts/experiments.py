@@ -177,6 +177,19 @@ def jobs_for(groups: list[str]) -> list[dict]:
         for learner in ("cq2l", "vqdqn"):
             for seed in SEEDS:
                 jobs.append(offline_job("mountaincar", "MountainCar-v0", learner, seed, 20_000, 2000))
+    # Tuned settings (see README): Acrobot's large angular velocities want the arctan
+    # encoding of Eq. 5; MountainCar's velocity (|v| < 0.07) wants lambda scaled to the data;
+    # both datasets are noisy behaviours that a larger penalty keeps the policy close to.
+    if "acrobot_tuned" in groups:
+        for learner, extra in (("cq2l", {"alpha": 4.0}), ("vqdqn", {})):
+            for seed in SEEDS:
+                jobs.append(offline_job("acrobot_tuned", "Acrobot-v1", learner, seed, 20_000, 2000,
+                                        encoding="arctan", **extra))
+    if "mountaincar_tuned" in groups:
+        for learner, extra in (("cq2l", {"alpha": 4.0}), ("vqdqn", {})):
+            for seed in SEEDS:
+                jobs.append(offline_job("mountaincar_tuned", "MountainCar-v0", learner, seed, 20_000, 2000,
+                                        lambda_init="data", **extra))
     return jobs
 
 
@@ -206,8 +219,8 @@ def summarise(results: list[dict]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", nargs="+", default=["cartpole", "alpha", "acrobot", "mountaincar", "expert"],
-                        choices=["cartpole", "alpha", "acrobot", "mountaincar", "expert"],
+    all_groups = ["cartpole", "alpha", "acrobot", "mountaincar", "acrobot_tuned", "mountaincar_tuned", "expert"]
+    parser.add_argument("--only", nargs="+", default=all_groups, choices=all_groups,
                         help="groups to run (expert needs cartpole's results)")
     parser.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     args = parser.parse_args()

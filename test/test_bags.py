@@ -193,3 +193,27 @@ def test_cdr_parser_matches_rosbags_and_rejects_truncation():
     for cut in (2, 10, len(raw) - 3):
         with pytest.raises(CodecError, match="truncated|header"):
             parse_float32_multiarray_cdr(raw[:cut])
+
+
+def test_hand_serialised_answers_equal_rclpy_messages():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float32MultiArray, Int32
+
+    from cq2l_ros.data.codec import VectorParser, serialize_int32_cdr, serialize_vector_cdr
+    from cq2l_ros.nodes.common import float_array_msg
+
+    for value in (0, 2, -7, 2**31 - 1):
+        assert serialize_int32_cdr(value) == serialize_message(Int32(data=value))
+    for values in ([0.5, -1.25], [1.0, 2.0, 3.0], []):
+        for label in ("action", "observation", "q"):  # padding bytes may differ: compare content
+            msg = deserialize_message(serialize_vector_cdr(np.array(values), label), Float32MultiArray)
+            assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [(label, len(values), len(values))]
+            assert msg.layout.data_offset == 0 and list(msg.data) == values
+    parser = VectorParser()
+    for values in ([0.1, 0.2, 0.3, 0.4], [0.5, 0.6, 0.7, 0.8], [1.0, 2.0], [1.0, 2.0, 3.0, 4.0]):
+        raw = serialize_message(float_array_msg(values, "observation"))
+        dims, offset, data = parser.parse(raw)
+        assert dims == [("observation", len(values), len(values))] and offset == 0
+        np.testing.assert_array_equal(data, np.array(values, np.float32))
+        back = deserialize_message(raw, Float32MultiArray)
+        np.testing.assert_array_equal(back.data, data)

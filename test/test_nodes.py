@@ -58,7 +58,7 @@ def test_policy_answers_valid_and_ignores_invalid_observations(graph, tmp_path):
     assert graph.spin_until(lambda: node.count_subscribers("action") > 0 and client.obs_pub.get_subscription_count() > 0)
     reference = GreedyPolicy(Checkpoint.load(ckpt))
     good = [[0.01, 0.2, -0.03, 0.1], [0.5, -1.0, 0.1, 0.4], [-0.2, 0.0, 0.05, -0.3]]
-    bad_raw = [b"\x00\x01\x00\x00\x05", b"", serialize_float32_multiarray_cdr(np.zeros((1, 12)))[:-3]]
+    bad_raw = [b"\x00\x01\x00\x00\x05", b"\x07", serialize_float32_multiarray_cdr(np.zeros((1, 12)))[:-3]]
     for obs in good:
         client.send([1.0, 2.0])  # wrong length
         client.send([float("nan")] * 4)
@@ -72,8 +72,8 @@ def test_policy_answers_valid_and_ignores_invalid_observations(graph, tmp_path):
     assert client.actions == [int(reference.act(np.array(o, np.float32).astype(float))) for o in good]
     np.testing.assert_allclose(client.q_values, [reference.q_values(np.array(o, np.float32).astype(float)) for o in good],
                                rtol=1e-5)
-    assert node.rejected["wrong_length"] == 3 and node.rejected["non_finite"] == 3 and node.rejected["empty"] >= 3
-    assert node.rejected["malformed"] >= 2
+    assert node.rejected["wrong_length"] == 3 and node.rejected["non_finite"] == 3 and node.rejected["empty"] == 3
+    assert node.rejected["malformed"] == 3
     assert node.answered == 3
 
 

@@ -153,6 +153,44 @@ def parse_float32_multiarray_cdr(raw: bytes | memoryview) -> tuple[list[tuple[st
 
 
 
+def serialize_int32_cdr(value: int) -> bytes:
+    """CDR bytes (little endian) of a ``std_msgs/msg/Int32``."""
+    return b"\x00\x01\x00\x00" + struct.pack("<i", value)
+
+
+def serialize_vector_cdr(values: np.ndarray, label: str) -> bytes:
+    """CDR bytes (little endian) of a 1-D ``Float32MultiArray`` with one labelled dimension."""
+    values = np.asarray(values, dtype="<f4").ravel()
+    encoded = label.encode() + b"\x00"
+    head = struct.pack("<II", 1, len(encoded)) + encoded
+    head += b"\x00" * ((-len(head)) % 4)
+    head += struct.pack("<IIII", values.size, values.size, 0, values.size)
+    return b"\x00\x01\x00\x00" + head + values.tobytes()
+
+
+class VectorParser:
+    """``parse_float32_multiarray_cdr`` for a stream of messages that share one layout: a
+    message whose bytes before the data equal the previous one's is sliced, not parsed.
+    """
+
+    def __init__(self) -> None:
+        self._header = b""
+        self._parsed: tuple[list[tuple[str, int, int]], int] | None = None
+
+    def parse(self, raw: bytes) -> tuple[list[tuple[str, int, int]], int, np.ndarray]:
+        """``(dims, data_offset, data)``; ``CodecError`` for undecodable bytes."""
+        header = self._header
+        if self._parsed is not None and len(raw) > len(header) and raw.startswith(header):
+            body = memoryview(raw)[len(header):]
+            if len(body) == 4 * self._count:
+                dims, offset = self._parsed
+                return dims, offset, np.frombuffer(body, dtype=self._dtype)
+        dims, offset, data = parse_float32_multiarray_cdr(raw)
+        self._header = bytes(raw[: len(raw) - 4 * len(data)])
+        self._parsed, self._count, self._dtype = (dims, offset), len(data), data.dtype
+        return dims, offset, data
+
+
 def serialize_float32_multiarray_cdr(rows: np.ndarray) -> bytes:
     """CDR bytes (little endian) of a transitions message holding ``rows``."""
     rows = np.asarray(rows, dtype="<f4")

@@ -10,11 +10,15 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
+
+#: What rclpy raises when a signal shuts the context down while the executor builds its wait set.
+RCLError = _rclpy.RCLError
 
 #: Relative names: in the root namespace they resolve to the contract's /cq2l/... topics.
 TRANSITIONS_TOPIC = "cq2l/transitions"
@@ -119,6 +123,9 @@ def run(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
             rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        if rclpy.ok():  # a real error, not a signal racing the executor's wait
+            raise
     except ValueError as err:  # bad parameters or inputs found at start-up
         print(f"error: {err}", file=sys.stderr)
         code = 2

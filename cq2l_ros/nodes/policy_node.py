@@ -8,27 +8,27 @@ checkpoint JSON, transient_local); publishes ``action`` (Int32) and ``q_values``
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float32MultiArray, Int32, String
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
-from cq2l_ros.data.codec import CodecError, parse_float32_multiarray_cdr
+from cq2l_ros.data.codec import CodecError, VectorParser, serialize_int32_cdr, serialize_vector_cdr
 from cq2l_ros.nodes.common import (
     ACTION_TOPIC,
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
-    IO_QOS,
     MODEL_QOS,
     MODEL_TOPIC,
     OBSERVATION_TOPIC,
     Q_VALUES_TOPIC,
     declare,
     diagnostic_array,
-    float_array_msg,
     run,
 )
 
@@ -47,7 +47,11 @@ class PolicyNode(Node):
         seed = declare(self, "seed", 0, "seed of the finite-shot sampler")
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
         self.warn_period = declare(self, "warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0)
+        depth = declare(self, "queue_depth", 10, "history depth of observation/action/q_values (reliable)",
+                        minimum=1)
+        io_qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         self.rng = np.random.default_rng(seed)
+        self.parser = VectorParser()
         self.policy: GreedyPolicy | None = None
         self.model_info: dict = {}
         self.answered = 0
@@ -56,12 +60,12 @@ class PolicyNode(Node):
         self.models_rejected = 0
         self.busy_seconds = 0.0
 
-        self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, IO_QOS)
-        self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, IO_QOS)
+        self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, io_qos)
+        self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, io_qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         # Raw subscription: the CDR bytes go through the package's strict parser, so any
         # malformed message is one counted rejection, never an exception in the executor.
-        self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self.on_observation, IO_QOS, raw=True)
+        self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self.on_observation, io_qos, raw=True)
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self.on_model, MODEL_QOS)
         if self.checkpoint_path:
@@ -110,27 +114,28 @@ class PolicyNode(Node):
     def parse_observation(self, raw: bytes) -> np.ndarray | None:
         """The observation vector, or None after counting why it cannot be used."""
         try:
-            dims, offset, data = parse_float32_multiarray_cdr(raw)
+            dims, offset, data = self.parser.parse(raw)
         except CodecError as err:
             self._reject("malformed", str(err))
             return None
-        if len(data) == 0:
+        n_values = len(data)
+        if n_values == 0:
             self._reject("empty", "no values")
             return None
-        if dims and (offset != 0 or int(np.prod([d[1] for d in dims])) != len(data)):
-            self._reject("malformed", f"layout {dims} (offset {offset}) does not describe {len(data)} values")
+        if dims and (offset != 0 or math.prod(d[1] for d in dims) != n_values):
+            self._reject("malformed", f"layout {dims} (offset {offset}) does not describe {n_values} values")
             return None
         if self.policy is None:
             self._reject("no_model", "no model yet")
             return None
-        if len(data) != self.policy.obs_dim:
-            self._reject("wrong_length", f"{len(data)} values, the model takes {self.policy.obs_dim}")
+        if n_values != self.policy.obs_dim:
+            self._reject("wrong_length", f"{n_values} values, the model takes {self.policy.obs_dim}")
             return None
-        obs = data.astype(np.float64)
-        if not np.all(np.isfinite(obs)):
+        values = data.tolist()  # a handful of floats: plain Python is cheaper than numpy here
+        if not all(map(math.isfinite, values)):
             self._reject("non_finite", "NaN or Inf")
             return None
-        return obs
+        return np.array(values)
 
     def on_observation(self, raw: bytes) -> None:
         """Answer with the greedy action (and the Q-values)."""
@@ -140,9 +145,11 @@ class PolicyNode(Node):
             return
         policy = self.policy
         q = policy.q_values(obs, self.shots, self.rng)
-        self.action_pub.publish(Int32(data=int(np.argmax(q))))
+        # Pre-serialised answers: the same CDR bytes as Int32 / Float32MultiArray messages,
+        # without building Python message objects on the hot path.
+        self.action_pub.publish(serialize_int32_cdr(int(np.argmax(q))))
         if self.publish_q_values:
-            self.q_pub.publish(float_array_msg(q, "action"))
+            self.q_pub.publish(serialize_vector_cdr(q, "action"))
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
 

@@ -57,6 +57,8 @@ class TrainerNode(Node):
         ckpt_dir = declare(self, "checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)")
         self.checkpoint_every = declare(self, "checkpoint_every", 1000, "updates between checkpoints", minimum=1)
         resume = declare(self, "resume", False, "continue from checkpoint_dir/checkpoint.json if present")
+        encoding = declare(self, "encoding", "linear", "circuit input encoding: linear RX(lam*s) or arctan")
+        lambda_init = declare(self, "lambda_init", "one", "initial input scaling: one, or data (1/std of inputs)")
         schedule = declare(self, "lr_schedule", "linear",
                            "constant, or linear decay to 0 at max_updates (constant when max_updates is 0)")
         self.slice_s = declare(self, "update_slice", 0.002,
@@ -75,7 +77,10 @@ class TrainerNode(Node):
             raise ValueError(f"parameter lr_schedule: must be constant or linear, got {schedule!r}")
         if not self.max_updates:
             schedule = "constant"
-        self.learner = self._make_learner(env_id, learner_name, alpha, seed, batch_size, gamma, resume, schedule)
+        self.learner = self._make_learner(env_id, learner_name, resume, {
+            "seed": seed, "batch_size": batch_size, "gamma": gamma, "alpha": alpha if alpha >= 0 else None,
+            "lr_schedule": schedule, "schedule_steps": self.max_updates or 1, "encoding": encoding,
+            "lambda_init": lambda_init})
         self.dataset = ReplayBuffer(self.spec.obs_dim, capacity)
         self.bag_rows = 0
         if bags:
@@ -111,7 +116,7 @@ class TrainerNode(Node):
             f"{self.learner.updates} updates so far, max_updates={self.max_updates or 'none'}"
         )
 
-    def _make_learner(self, env_id, name, alpha, seed, batch_size, gamma, resume, schedule) -> Learner:
+    def _make_learner(self, env_id: str, name: str, resume: bool, overrides: dict) -> Learner:
         if resume and self.checkpoint_path is not None and self.checkpoint_path.exists():
             try:
                 learner = Learner.from_checkpoint(Checkpoint.load(self.checkpoint_path))
@@ -121,10 +126,10 @@ class TrainerNode(Node):
                 raise ValueError(f"cannot resume: {self.checkpoint_path} is for {learner.config.env_id}, not {env_id}")
             self.get_logger().info(f"resumed from {self.checkpoint_path} at {learner.updates} updates")
             return learner
-        overrides = {"env_id": env_id, "seed": seed, "batch_size": batch_size, "gamma": gamma,
-                     "alpha": alpha if alpha >= 0 else None, "lr_schedule": schedule,
-                     "schedule_steps": self.max_updates or 1}
-        return Learner(make_config(name, **overrides))
+        try:
+            return Learner(make_config(name, env_id=env_id, **overrides))
+        except ValueError as err:
+            raise ValueError(f"learner parameters: {err}") from None
 
     # ---- data --------------------------------------------------------------------------
 
@@ -153,6 +158,8 @@ class TrainerNode(Node):
         """Updates for up to ``update_slice`` seconds, then back to the executor."""
         if self.finished or len(self.dataset) < self.min_transitions:
             return
+        if self.learner.updates == 0:
+            self.learner.init_from_data(self.dataset.transitions().obs)
         start = time.perf_counter()
         learner, batch_size, w = self.learner, self.learner.config.batch_size, self._window
         # Short slices while messages arrive (one is taken between two slices), long ones
