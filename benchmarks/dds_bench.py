@@ -32,6 +32,7 @@ from rclpy.duration import Duration  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from std_msgs.msg import Float32MultiArray, Int32  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,6 +98,14 @@ def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: fl
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     clients = {"policy": RoundTrip(node, executor, "/bench_policy"), "echo": RoundTrip(node, executor, "/bench_echo")}
+    diagnostics: dict[str, str] = {}
+
+    def on_diag(msg) -> None:
+        for status in msg.status:
+            if status.name.endswith("policy"):
+                diagnostics.update({kv.key: kv.value for kv in status.values})
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     deadline = time.monotonic() + 30
     while not all(c.ready() for c in clients.values()) and time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.05)
@@ -125,12 +134,15 @@ def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: fl
     start_answers = c.answers
     sent = [0]
 
-    def tick() -> None:
-        c.pub.publish(msgs[sent[0] % 64])
-        sent[0] += 1
+    start = time.perf_counter()
+
+    def tick() -> None:  # on schedule: rclpy timers fire late, so catch up (a few at most)
+        due = min(int((time.perf_counter() - start) * 1000), sent[0] + 5)
+        while sent[0] < due:
+            c.pub.publish(msgs[sent[0] % 64])
+            sent[0] += 1
 
     timer = node.create_timer(0.001, tick)
-    start = time.perf_counter()
     while time.perf_counter() - start < stream_seconds:
         executor.spin_once(timeout_sec=0.01)
     timer.cancel()
@@ -139,6 +151,10 @@ def bench_round_trip(ckpt: Path, rounds: int, per_round: int, stream_seconds: fl
     drain = time.perf_counter() + 5
     while c.answers - start_answers < sent and time.perf_counter() < drain:
         executor.spin_once(timeout_sec=0.01)
+    end = time.perf_counter() + 1.5  # one more diagnostics message
+    while time.perf_counter() < end:
+        executor.spin_once(timeout_sec=0.05)
+    result["policy_diagnostics"] = dict(diagnostics)
     result["stream"] = {"rate_hz": sent / elapsed, "seconds": elapsed, "sent": sent,
                         "answered": c.answers - start_answers, "lost": sent - (c.answers - start_answers)}
     for p in (policy, echo):

@@ -44,11 +44,16 @@ from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, TRANSITIONS_QOS, float_arra
 from cq2l_ros.resources import BUNDLED_BAG  # noqa: E402
 
 
+CHILDREN: list[subprocess.Popen] = []
+
+
 def node_proc(module: str, *params: str, log=subprocess.DEVNULL) -> subprocess.Popen:
     args = [sys.executable, "-m", f"cq2l_ros.nodes.{module}", "--ros-args"]
     for p in params:
         args += ["-p", p]
-    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    CHILDREN.append(proc)
+    return proc
 
 
 def bad_observations(rng: np.random.Generator, count: int) -> list[bytes | Float32MultiArray]:
@@ -127,6 +132,18 @@ def bad_models(valid: str, count: int) -> list[str]:
     return [variants[i % len(variants)] for i in range(count)]
 
 
+def publish_with_backpressure(pub, msg, client) -> None:
+    """Publish on a keep-all writer, waiting while its history is full (DDS back-pressure)."""
+    from cq2l_ros.nodes.common import RCLError
+
+    while True:
+        try:
+            pub.publish(msg)
+            return
+        except RCLError:
+            client.executor.spin_once(timeout_sec=0.002)
+
+
 class Client:
     def __init__(self) -> None:
         self.node = rclpy.create_node("stress_client")
@@ -188,8 +205,8 @@ def part_a(count: int, tmp: Path) -> dict:
     valid_rows = 0
     for i in range(0, count, 10):
         for raw in bad_t[i : i + 10]:
-            c.trans.publish(raw)
-        c.trans.publish(good)
+            publish_with_backpressure(c.trans, raw, c)
+        publish_with_backpressure(c.trans, good, c)
         valid_rows += 1
         c.executor.spin_once(timeout_sec=0)
     c.spin_until(lambda: c.stat("trainer", "rows_received") >= base_rows + valid_rows
@@ -271,6 +288,14 @@ def part_c(tmp: Path) -> dict:
             else out.stderr.strip().splitlines()[-1]}
 
 
+def _stop_children() -> None:
+    """No node of this run outlives it, whatever went wrong."""
+    for proc in list(CHILDREN):
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=10_000, help="malformed messages per input (default 10000)")
@@ -278,10 +303,13 @@ def main() -> int:
     parser.add_argument("--json", help="also write the report here")
     args = parser.parse_args()
     rclpy.init()
-    with tempfile.TemporaryDirectory() as tmp:
-        report = {"malformed": part_a(args.count, Path(tmp)), "sigkill": part_b(args.kills, Path(tmp)),
-                  "corrupt_bag": part_c(Path(tmp))}
-    rclpy.shutdown()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            report = {"malformed": part_a(args.count, Path(tmp)), "sigkill": part_b(args.kills, Path(tmp)),
+                      "corrupt_bag": part_c(Path(tmp))}
+    finally:
+        _stop_children()
+        rclpy.try_shutdown()
     print(json.dumps(report, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))

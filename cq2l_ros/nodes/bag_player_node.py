@@ -18,7 +18,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray
 
 from cq2l_ros.data.bags import BagError, iter_bag_messages, read_bag
-from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, declare, run
+from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, RCLError, declare, run
 
 
 class BagPlayerNode(Node):
@@ -44,6 +44,7 @@ class BagPlayerNode(Node):
         self.done = Future()
         self.exit_code = 0
         self.sent = 0
+        self.backoffs = 0
         self.started = 0.0
         self.get_logger().info(f"playing {bag}: {len(self.messages)} messages, {self.total_rows} transitions")
         self.timer = self.create_timer(1.0 / self.rate if self.rate > 0 else 0.01, self.on_timer)
@@ -55,14 +56,16 @@ class BagPlayerNode(Node):
                 self.get_logger().info("waiting for subscribers", throttle_duration_sec=5.0)
                 return
             self.started = time.perf_counter()
-        if self.rate > 0:
-            self.pub.publish(self.messages[self.sent])
+        end = self.sent + 1 if self.rate > 0 else min(len(self.messages), self.sent + self.chunk)
+        while self.sent < end:
+            try:
+                self.pub.publish(self.messages[self.sent])
+            except RCLError:
+                # The keep-all writer history is full (subscribers are behind): this is the
+                # back-pressure; try again on the next tick.
+                self.backoffs += 1
+                return
             self.sent += 1
-        else:
-            end = min(len(self.messages), self.sent + self.chunk)
-            for raw in self.messages[self.sent : end]:
-                self.pub.publish(raw)
-            self.sent = end
         if self.sent >= len(self.messages):
             # Keep-all reliable on both ends: nothing is overwritten, so waiting once for the
             # subscribers' acknowledgements at the end is enough to know all was delivered.
@@ -76,7 +79,7 @@ class BagPlayerNode(Node):
         self.timer.cancel()
         self.get_logger().info(
             f"played {self.sent} messages ({self.total_rows if self.sent == len(self.messages) else '?'} "
-            f"transitions) in {seconds:.2f}s"
+            f"transitions) in {seconds:.2f}s ({self.backoffs} back-offs to a full writer queue)"
         )
         self.done.set_result(self.sent)
 
