@@ -28,11 +28,10 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(101 + os.getpid() % 50))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from std_msgs.msg import Float32MultiArray, Int32  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,10 +64,7 @@ class RoundTrip:
         self.node, self.executor = node, executor
         self.pub = node.create_publisher(Float32MultiArray, f"{namespace}/observation", IO_QOS)
         self.answers = 0
-        # The client's own reader keeps up to 1000 answers: a user stack chooses its depth, and
-        # this one must not drop answers while the Python client is busy publishing.
-        node.create_subscription(Int32, f"{namespace}/action", self._on_action,
-                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        node.create_subscription(Int32, f"{namespace}/action", self._on_action, IO_QOS)
 
     def _on_action(self, _msg) -> None:
         self.answers += 1

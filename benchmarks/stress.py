@@ -43,7 +43,6 @@ from cq2l_ros.learners import Learner, make_config  # noqa: E402
 from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, TRANSITIONS_QOS, float_array_msg  # noqa: E402
 from cq2l_ros.resources import BUNDLED_BAG  # noqa: E402
 
-
 CHILDREN: list[subprocess.Popen] = []
 
 
@@ -101,7 +100,9 @@ def bad_transitions(rng: np.random.Generator, count: int) -> list[bytes]:
         if k == 4:
             raw[12:22] = b"xxxxxxxxxx"  # wrong layout label
         elif k == 5:
-            raw = raw[: int(rng.integers(4, len(raw) - 1))]  # truncated
+            # Truncated by at least 4 bytes: the transport pads a payload to 4-byte alignment,
+            # so a cut of 1-3 bytes arrives whole again (with zeros in the last value).
+            raw = raw[: int(rng.integers(4, len(raw) - 4))]
         elif k == 6:
             raw = bytearray(rng.integers(0, 256, size=64, dtype=np.uint8))
         elif k == 7:
@@ -221,10 +222,14 @@ def part_a(count: int, tmp: Path) -> dict:
         if i % 10 == 0:
             c.executor.spin_once(timeout_sec=0.002)
     new_model = Learner(make_config("cq2l", seed=2)).checkpoint({"updates": 4242}).to_json(include_training_state=False)
-    c.model.publish(String(data=new_model))
-    c.spin_until(lambda: c.diag.get("policy", {}).get("model_updates") == "4242", 60)
+    attempts = 0
+    while attempts < 4 and c.diag.get("policy", {}).get("model_updates") != "4242":
+        c.model.publish(String(data=new_model))  # latched, depth 1: re-sent only if not yet seen
+        attempts += 1
+        c.spin_until(lambda: c.diag.get("policy", {}).get("model_updates") == "4242", 30)
     model_result = {"malformed_sent": count, "rejected_seen_by_policy": c.stat("policy", "models_rejected"),
-                    "final_valid_model_installed": c.diag.get("policy", {}).get("model_updates") == "4242"}
+                    "final_valid_model_installed": c.diag.get("policy", {}).get("model_updates") == "4242",
+                    "valid_model_publishes": attempts}
     before = c.answers
     c.obs.publish(valid_obs)
     c.spin_until(lambda: c.answers > before, 5)

@@ -23,6 +23,7 @@ from cq2l_ros.nodes.common import (
     ACTION_TOPIC,
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
+    IO_DEPTH,
     MODEL_QOS,
     MODEL_TOPIC,
     OBSERVATION_TOPIC,
@@ -47,9 +48,7 @@ class PolicyNode(Node):
         seed = declare(self, "seed", 0, "seed of the finite-shot sampler")
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
         self.warn_period = declare(self, "warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0)
-        # 100, not the design card's 10: at 1 kHz, 10 samples are 10 ms of slack, less than
-        # one scheduler hiccup of a busy 2-core machine (measured: 49 of 25,688 answers lost).
-        depth = declare(self, "queue_depth", 100, "history depth of observation/action/q_values (reliable)",
+        depth = declare(self, "queue_depth", IO_DEPTH, "history depth of observation/action/q_values (reliable)",
                         minimum=1)
         io_qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         self.rng = np.random.default_rng(seed)
