@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 from cq2l_ros.data.bags import read_bag  # noqa: E402
 from cq2l_ros.data.codec import serialize_float32_multiarray_cdr  # noqa: E402
 from cq2l_ros.learners import Learner, make_config  # noqa: E402
-from cq2l_ros.nodes.common import IO_QOS, TRANSITIONS_QOS, float_array_msg  # noqa: E402
+from cq2l_ros.nodes.common import ANSWER_QOS, IO_QOS, TRANSITIONS_QOS, float_array_msg  # noqa: E402
 from cq2l_ros.resources import BUNDLED_BAG  # noqa: E402
 
 
@@ -62,7 +62,9 @@ class RoundTrip:
 
     def __init__(self, node, executor, namespace: str) -> None:
         self.node, self.executor = node, executor
-        self.pub = node.create_publisher(Float32MultiArray, f"{namespace}/observation", IO_QOS)
+        # Keep-all: a user stack that wants every observation answered lets DDS re-send
+        # what the transport drops (see ANSWER_QOS).
+        self.pub = node.create_publisher(Float32MultiArray, f"{namespace}/observation", ANSWER_QOS)
         self.answers = 0
         node.create_subscription(Int32, f"{namespace}/action", self._on_action, IO_QOS)
 

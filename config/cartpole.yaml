@@ -28,7 +28,7 @@ policy_node:
     subscribe_model: true
     shots: 0                 # > 0: finite-shot readout, as a QPU would report it
     publish_q_values: true
-    queue_depth: 100         # observation/action/q_values history (reliable)
+    queue_depth: 0           # observation history: 0 keeps all (every one answered), N keeps the newest N
     seed: 0
     diagnostics_period: 1.0
     warn_throttle: 5.0

@@ -39,6 +39,10 @@ MODEL_QOS = QoSProfile(
 #: that is 10 ms of slack, and a depth-10 writer dropped 29 of 60,000 unacknowledged samples).
 IO_DEPTH = 100
 IO_QOS = QoSProfile(depth=IO_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+#: The policy's answers: reliable keep-all, so a sample the transport drops is re-sent rather
+#: than pushed out of a keep-last history before the reader's acknowledgement (at 1 kHz a
+#: depth-100 writer still lost 37 of 60,000 that way). Readers may use any depth.
+ANSWER_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 

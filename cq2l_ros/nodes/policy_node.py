@@ -21,13 +21,14 @@ from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
 from cq2l_ros.data.codec import CodecError, VectorParser, serialize_int32_cdr, serialize_vector_cdr
 from cq2l_ros.nodes.common import (
     ACTION_TOPIC,
+    ANSWER_QOS,
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
-    IO_DEPTH,
     MODEL_QOS,
     MODEL_TOPIC,
     OBSERVATION_TOPIC,
     Q_VALUES_TOPIC,
+    RCLError,
     declare,
     diagnostic_array,
     run,
@@ -48,9 +49,10 @@ class PolicyNode(Node):
         seed = declare(self, "seed", 0, "seed of the finite-shot sampler")
         period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
         self.warn_period = declare(self, "warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0)
-        depth = declare(self, "queue_depth", IO_DEPTH, "history depth of observation/action/q_values (reliable)",
-                        minimum=1)
-        io_qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        depth = declare(self, "queue_depth", 0,
+                        "observation history: 0 keeps all (every observation answered, in order), "
+                        "N > 0 keeps the newest N", minimum=0)
+        io_qos = ANSWER_QOS if depth == 0 else QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         self.rng = np.random.default_rng(seed)
         self.parser = VectorParser()
         self.policy: GreedyPolicy | None = None
@@ -61,8 +63,9 @@ class PolicyNode(Node):
         self.models_rejected = 0
         self.busy_seconds = 0.0
 
-        self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, io_qos)
-        self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, io_qos)
+        self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, ANSWER_QOS)
+        self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, ANSWER_QOS)
+        self.publish_failures = 0
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         # Raw subscription: the CDR bytes go through the package's strict parser, so any
         # malformed message is one counted rejection, never an exception in the executor.
@@ -148,15 +151,21 @@ class PolicyNode(Node):
         q = policy.q_values(obs, self.shots, self.rng)
         # Pre-serialised answers: the same CDR bytes as Int32 / Float32MultiArray messages,
         # without building Python message objects on the hot path.
-        self.action_pub.publish(serialize_int32_cdr(int(np.argmax(q))))
-        if self.publish_q_values:
-            self.q_pub.publish(serialize_vector_cdr(q, "action"))
+        try:
+            self.action_pub.publish(serialize_int32_cdr(int(np.argmax(q))))
+            if self.publish_q_values:
+                self.q_pub.publish(serialize_vector_cdr(q, "action"))
+        except RCLError as err:  # keep-all history full: a matched reader stopped acknowledging
+            self.publish_failures += 1
+            self.get_logger().warning(f"answer not published: {err}", throttle_duration_sec=self.warn_period)
+            return
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
 
     def publish_diagnostics(self) -> None:
         """Counters and the model in use."""
-        values = {"answered": self.answered, "models_loaded": self.models_loaded,
+        values = {"answered": self.answered, "publish_failures": self.publish_failures,
+                  "models_loaded": self.models_loaded,
                   "models_rejected": self.models_rejected, "shots": self.shots,
                   "mean_answer_us": 1e6 * self.busy_seconds / max(1, self.answered)}
         values.update({f"rejected_{k}": v for k, v in self.rejected.items()})
