@@ -158,6 +158,11 @@ def bench_env(
         "parameters": qf.num_parameters,
         "inference_us": 1e6 * median_seconds(lambda: qf.q_values(obs1), 200, max(5, int(41 * scale))),
     }
+    from cq2l_ros.checkpoint import GreedyPolicy
+
+    served = GreedyPolicy(learner.checkpoint(include_training_state=False))
+    result["served_policy_inference_us"] = 1e6 * median_seconds(lambda: served.q_values(obs1), 200,
+                                                                max(5, int(41 * scale)))
     progress(f"{env_id}: forward+gradient")
     result["forward_grad_b16_us"] = 1e6 * median_seconds(fwd_grad, 20, max(5, int(41 * scale)))
     progress(f"{env_id}: CQ2L update")
@@ -257,6 +262,8 @@ def format_report(report: dict[str, Any]) -> str:
             f"{r['env_id']:<16}{r['n_qubits']:>7}{r['n_layers']:>7}{r['parameters']:>7}"
             f"{r['inference_us']:>10.1f}{r['forward_grad_b16_us']:>12.1f}{r['update_us']:>11.1f}{pl:>14}{ratio:>8}"
         )
+    for r in report["envs"]:
+        lines.append(f"{r['env_id']}: served policy (mean of A and B, one observation) {r['served_policy_inference_us']:.1f} us")
     for r in report["envs"]:
         if "pennylane_max_abs_q_diff" in r:
             lines.append(f"{r['env_id']}: max |Q_ours - Q_PennyLane| = {r['pennylane_max_abs_q_diff']:.2e}")
