@@ -86,6 +86,7 @@ def test_colcon_build_puts_console_scripts_where_ros2_run_looks(tmp_path):
     assert (share / "ament_index" / "resource_index" / "packages" / "cq2l_ros").exists()
     assert (share / "cq2l_ros" / "config" / "cartpole.yaml").exists()
     assert (share / "cq2l_ros" / "package.xml").exists()
+    assert list((ws / "install").rglob("cartpole_dqn.mcap")), "the bundled bag is not installed"
     # The installed script runs from the install space.
     out = subprocess.run([str(lib / "cq2l"), "--help"], capture_output=True, text=True, timeout=60,
                          env={**os.environ, "PYTHONPATH": ""}, cwd=tmp_path)
