@@ -126,6 +126,7 @@ def bad_models(valid: str, count: int) -> list[str]:
     variants.append(valid[: len(valid) // 3])
     variants.append("[]")
     variants.append("{" * 10_000)
+    variants.append("[" * 100_000)  # deeper than Python's recursion limit
     variants.append("x" * 1_000_000)
     v = dict(obj)
     v["architecture"] = {"kind": "quantum", "n_qubits": 99}

@@ -134,6 +134,8 @@ class Checkpoint:
             raise CheckpointError(f"{source}: {err}") from None
         except (ValueError, UnicodeDecodeError) as err:
             raise CheckpointError(f"{source}: not valid JSON (truncated or corrupt?): {err}") from None
+        except RecursionError:
+            raise CheckpointError(f"{source}: JSON nested too deeply") from None
         return cls.from_dict(obj, source)
 
     @classmethod

@@ -60,6 +60,11 @@ def test_rejects_truncated(checkpoint):
         Checkpoint.from_json(text[: len(text) // 2])
 
 
+def test_rejects_deeply_nested_json():
+    with pytest.raises(CheckpointError, match="nested too deeply"):
+        Checkpoint.from_json("[" * 100_000)
+
+
 def test_rejects_unknown_version(checkpoint):
     with pytest.raises(CheckpointError, match="version 99"):
         Checkpoint.from_json(_mutated(checkpoint, lambda o: o.update(version=99)))

@@ -90,7 +90,7 @@ def test_policy_waits_for_a_model_then_swaps_and_rejects_bad_ones(graph):
     client.model_pub.publish(String(data=model_json(seed=1, updates=10)))
     assert graph.spin_until(lambda: node.models_loaded == 1)
     first = node.policy
-    for bad in ("{not json", json.dumps({"format": "cq2l_ros.checkpoint", "version": 1}), "x" * 100):
+    for bad in ("{not json", json.dumps({"format": "cq2l_ros.checkpoint", "version": 1}), "[" * 100_000):
         client.model_pub.publish(String(data=bad))
         graph.spin_until(lambda: False, 0.2)
     assert graph.spin_until(lambda: node.models_rejected == 3)

@@ -222,7 +222,7 @@ def read_bag(
     if METADATA_KEY in custom:
         try:
             metadata = json.loads(custom[METADATA_KEY])
-        except ValueError:
+        except (ValueError, RecursionError):
             metadata = {}
     if obs_dim is None and isinstance(metadata.get("obs_dim"), int):
         obs_dim = metadata["obs_dim"]

@@ -106,6 +106,10 @@ class PolicyNode(Node):
         except (CheckpointError, ValueError) as err:
             self.models_rejected += 1
             self.get_logger().error(f"rejected model: {err}", throttle_duration_sec=self.warn_period)
+        except Exception as err:  # noqa: BLE001 - whatever a message does, the node must not die
+            self.models_rejected += 1
+            self.get_logger().error(f"rejected model ({type(err).__name__}): {err}",
+                                    throttle_duration_sec=self.warn_period)
 
     # ---- observations ------------------------------------------------------------------
 
