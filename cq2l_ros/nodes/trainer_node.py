@@ -100,7 +100,6 @@ class TrainerNode(Node):
         self.last_saved = self.learner.updates
         self._window = {"updates": 0, "time": time.perf_counter(), "td": 0.0, "gap": 0.0, "q": 0.0}
         self.last_stats = {"td_loss": float("nan"), "conservative_gap": float("nan"), "mean_q": float("nan")}
-        self.update_seconds = 0.0
         self._messages_at_last_slice = 0
 
         self.model_pub = self.create_publisher(String, MODEL_TOPIC, MODEL_QOS)
@@ -180,7 +179,6 @@ class TrainerNode(Node):
             if self.max_updates and learner.updates >= self.max_updates:
                 self.finish()
                 break
-        self.update_seconds += time.perf_counter() - start
 
     def finish(self) -> None:
         """Stop training: last model and checkpoint out, then keep serving diagnostics."""
