@@ -24,6 +24,10 @@ class CodecError(ValueError):
     """A transitions message that does not follow the contract."""
 
 
+class LayoutError(CodecError):
+    """The bytes or the layout are wrong (as opposed to the values in a well-formed array)."""
+
+
 def layout_dims(n_rows: int, width: int) -> list[tuple[str, int, int]]:
     """``(label, size, stride)`` of the two layout dimensions."""
     return [(TRANSITION_LABEL, n_rows, n_rows * width), (FIELD_LABEL, width, width)]
@@ -33,24 +37,24 @@ def check_layout(dims: list[tuple[str, int, int]], data_offset: int, n_values: i
     """Check the layout of a message against the contract; returns the number of rows N."""
     width = row_width(obs_dim)
     if len(dims) != 2:
-        raise CodecError(f"layout must have 2 dimensions (transition, field), got {len(dims)}")
+        raise LayoutError(f"layout must have 2 dimensions (transition, field), got {len(dims)}")
     (label0, n_rows, stride0), (label1, size1, stride1) = dims
     if label0 != TRANSITION_LABEL or label1 != FIELD_LABEL:
-        raise CodecError(
+        raise LayoutError(
             f"layout labels must be ('{TRANSITION_LABEL}', '{FIELD_LABEL}'), got ({label0!r}, {label1!r})"
         )
     if size1 != width or stride1 != width:
-        raise CodecError(
+        raise LayoutError(
             f"field dimension must have size and stride {width} (obs_dim {obs_dim}), got {size1}/{stride1}"
         )
     if not 1 <= n_rows <= MAX_ROWS_PER_MESSAGE:
-        raise CodecError(f"a message must carry 1..{MAX_ROWS_PER_MESSAGE} transitions, got {n_rows}")
+        raise LayoutError(f"a message must carry 1..{MAX_ROWS_PER_MESSAGE} transitions, got {n_rows}")
     if stride0 != n_rows * width:
-        raise CodecError(f"transition stride must be {n_rows * width}, got {stride0}")
+        raise LayoutError(f"transition stride must be {n_rows * width}, got {stride0}")
     if data_offset != 0:
-        raise CodecError(f"data_offset must be 0, got {data_offset}")
+        raise LayoutError(f"data_offset must be 0, got {data_offset}")
     if n_values != n_rows * width:
-        raise CodecError(f"layout says {n_rows}x{width} = {n_rows * width} values, data has {n_values}")
+        raise LayoutError(f"layout says {n_rows}x{width} = {n_rows * width} values, data has {n_values}")
     return n_rows
 
 
@@ -66,6 +70,16 @@ def decode_rows(
     rows = np.asarray(data, dtype=np.float64).reshape(n_rows, row_width(obs_dim))
     check_rows(rows, obs_dim, n_actions)
     return rows
+
+
+def decode_message(raw: bytes, obs_dim: int | None, n_actions: int | None = None) -> np.ndarray:
+    """Validated rows of one serialised transitions message (``obs_dim`` None: from its width)."""
+    dims, offset, data = parse_float32_multiarray_cdr(raw)
+    if obs_dim is None:
+        if len(dims) != 2:
+            raise LayoutError("layout must have 2 dimensions (transition, field)")
+        obs_dim = infer_obs_dim(dims[1][1])
+    return decode_rows(dims, offset, data, obs_dim, n_actions)
 
 
 def check_rows(rows: np.ndarray, obs_dim: int, n_actions: int | None = None) -> None:
@@ -93,7 +107,7 @@ def decode_transitions(dims, data_offset, data, obs_dim, n_actions=None) -> Tran
 def infer_obs_dim(width: int) -> int:
     """D from a row width W = 2D + 4."""
     if width < 6 or (width - 4) % 2:
-        raise CodecError(f"row width {width} is not 2*obs_dim + 4")
+        raise LayoutError(f"row width {width} is not 2*obs_dim + 4")
     return (width - 4) // 2
 
 
@@ -108,16 +122,16 @@ def parse_float32_multiarray_cdr(raw: bytes | memoryview) -> tuple[list[tuple[st
     """
     buf = memoryview(raw)
     if len(buf) < 4:
-        raise CodecError("CDR message shorter than its 4-byte header")
+        raise LayoutError("CDR message shorter than its 4-byte header")
     if buf[0] != 0 or buf[1] not in (0, 1):
-        raise CodecError("not a plain CDR encapsulation")
+        raise LayoutError("not a plain CDR encapsulation")
     endian = "<" if buf[1] == 1 else ">"
     body = buf[4:]
     pos = 0
 
     def need(count: int) -> None:
         if pos + count > len(body):
-            raise CodecError("CDR message truncated")
+            raise LayoutError("CDR message truncated")
 
     def align(n: int) -> None:
         nonlocal pos
@@ -133,13 +147,13 @@ def parse_float32_multiarray_cdr(raw: bytes | memoryview) -> tuple[list[tuple[st
 
     n_dims = u32()
     if n_dims > 16:
-        raise CodecError(f"implausible number of layout dimensions: {n_dims}")
+        raise LayoutError(f"implausible number of layout dimensions: {n_dims}")
     dims = []
     for _ in range(n_dims):
         length = u32()
         need(length)
         if length == 0:
-            raise CodecError("CDR string without terminator")
+            raise LayoutError("CDR string without terminator")
         label = bytes(body[pos : pos + length - 1]).decode("utf-8", errors="replace")
         pos += length
         size, stride = u32(), u32()

@@ -18,7 +18,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray
 
 from cq2l_ros.data.bags import STORAGES, BagError, BagWriter, reliable_qos
-from cq2l_ros.data.codec import CodecError, check_layout, check_rows, infer_obs_dim, parse_float32_multiarray_cdr
+from cq2l_ros.data.codec import CodecError, decode_message
 from cq2l_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
@@ -81,13 +81,8 @@ class BagRecorderNode(Node):
     def on_message(self, raw: bytes) -> None:
         """Validate and append one message."""
         try:
-            dims, offset, data = parse_float32_multiarray_cdr(raw)
-            if not self.obs_dim:
-                if len(dims) != 2:
-                    raise CodecError("layout must have 2 dimensions (transition, field)")
-                self.obs_dim = infer_obs_dim(dims[1][1])
-            n_rows = check_layout(dims, offset, len(data), self.obs_dim)
-            check_rows(data.astype(float).reshape(n_rows, -1), self.obs_dim)
+            rows = decode_message(raw, self.obs_dim or None)
+            self.obs_dim = self.obs_dim or (rows.shape[1] - 4) // 2
         except CodecError as err:
             self.rejected += 1
             self.get_logger().warning(f"message not recorded: {err}", throttle_duration_sec=5.0)
@@ -100,7 +95,7 @@ class BagRecorderNode(Node):
                 self.exit_code = 2
                 self.done.set_result(None)
                 return
-        self.writer.write_raw(bytes(raw), n_rows, time.time_ns())
+        self.writer.write_raw(bytes(raw), rows.shape[0], time.time_ns())
         if self.max_messages and self.writer.messages >= self.max_messages and not self.done.done():
             self.done.set_result(None)
 

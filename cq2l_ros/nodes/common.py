@@ -15,8 +15,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
-
 #: What rclpy raises when a signal shuts the context down while the executor builds its wait set.
 RCLError = _rclpy.RCLError
 
@@ -93,11 +91,6 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.6g}"
     return str(value)
-
-
-def transitions_cdr(rows) -> bytes:
-    """Serialised ``Float32MultiArray`` of transition rows (published as raw bytes)."""
-    return serialize_float32_multiarray_cdr(rows)
 
 
 def float_array_msg(values, label: str):

@@ -23,6 +23,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float32, Float32MultiArray, Int32
 
 from cq2l_ros.checkpoint import write_atomic
+from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
 from cq2l_ros.envs import ENVS, env_spec
 from cq2l_ros.evaluation import EVAL_SEED_OFFSET, make_env
 from cq2l_ros.nodes.common import (
@@ -37,7 +38,6 @@ from cq2l_ros.nodes.common import (
     diagnostic_array,
     float_array_msg,
     run,
-    transitions_cdr,
 )
 
 MODES = ("greedy", "random", "epsilon")
@@ -113,7 +113,7 @@ class GymBridgeNode(Node):
         self.episode_return += float(reward)
         if self.publish_transitions:
             row = np.concatenate([self.obs, [action, reward], next_obs, [terminated, truncated]])
-            self.transitions_pub.publish(transitions_cdr(row[None]))
+            self.transitions_pub.publish(serialize_float32_multiarray_cdr(row[None]))
         self.obs = np.asarray(next_obs, dtype=np.float64)
         if terminated or truncated:
             self.returns.append(self.episode_return)

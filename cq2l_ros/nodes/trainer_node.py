@@ -11,14 +11,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, String
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError
 from cq2l_ros.data.bags import BagError, read_bags
-from cq2l_ros.data.codec import CodecError, check_layout, check_rows, parse_float32_multiarray_cdr
+from cq2l_ros.data.codec import CodecError, LayoutError, decode_message
 from cq2l_ros.data.dataset import ReplayBuffer
 from cq2l_ros.envs import ENVS, env_spec
 from cq2l_ros.learners import PRESETS, Learner, make_config
@@ -141,15 +140,12 @@ class TrainerNode(Node):
         """Validate one message (N >= 1 rows) and add it to the dataset."""
         self.messages_received += 1
         try:
-            dims, offset, data = parse_float32_multiarray_cdr(raw)
-            n_rows = check_layout(dims, offset, len(data), self.spec.obs_dim)
-            rows = data.astype(np.float64).reshape(n_rows, -1)
-            check_rows(rows, self.spec.obs_dim, self.spec.n_actions)
+            rows = decode_message(raw, self.spec.obs_dim, self.spec.n_actions)
         except CodecError as err:
-            self._reject("layout" if "layout" in str(err) or "dimension" in str(err) else "values", str(err))
+            self._reject("layout" if isinstance(err, LayoutError) else "values", str(err))
             return
         self.dataset.add_rows(rows)
-        self.rows_received += n_rows
+        self.rows_received += rows.shape[0]
 
     # ---- training ----------------------------------------------------------------------
 
@@ -157,7 +153,7 @@ class TrainerNode(Node):
         """Updates for up to ``update_slice`` seconds, then back to the executor."""
         if self.finished or len(self.dataset) < self.min_transitions:
             return
-        if self.learner.updates == 0:
+        if self.learner.updates == 0 and self.learner.config.lambda_init == "data":
             self.learner.init_from_data(self.dataset.transitions().obs)
         start = time.perf_counter()
         learner, batch_size, w = self.learner, self.learner.config.batch_size, self._window
