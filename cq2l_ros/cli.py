@@ -68,15 +68,20 @@ def _env_arg(parser: argparse.ArgumentParser, default: str | None = DEFAULT_ENV)
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    """`cq2l collect`: make a dataset bag."""
-    from cq2l_ros.behavior import collect_dataset
+    """`cq2l collect`: make a dataset bag, stamped with the wall-clock time of each transition."""
+    from cq2l_ros.behavior import collect
     from cq2l_ros.data.bags import write_bag
+    from cq2l_ros.protocol import check_collection_seed
 
     out = Path(args.out or f"{args.env.split('-')[0].lower()}_{args.policy}_{args.steps}")
     if out.exists():
         raise CliError(f"{out} exists already; choose another --out")
     if args.steps < 1:
         raise CliError("--steps must be >= 1")
+    try:
+        check_collection_seed(args.seed)
+    except ValueError as err:
+        raise CliError(f"--seed: {err}") from None
     policy = args.policy
     if policy == "checkpoint":
         if not args.checkpoint:
@@ -84,15 +89,17 @@ def cmd_collect(args: argparse.Namespace) -> int:
         policy = f"checkpoint:{args.checkpoint}"
     bar = Progress(f"collect {args.env}", args.steps, not args.quiet)
     try:
-        transitions, meta = collect_dataset(
-            args.env, args.steps, policy, args.seed, args.epsilon, lambda s, n: bar.update(s)
-        )
+        made = collect(args.env, args.steps, policy, args.seed, args.epsilon, lambda s, n: bar.update(s))
     except ValueError as err:  # includes CheckpointError
         raise CliError(str(err)) from None
-    write_bag(out, transitions, args.storage, meta, args.rows_per_message)
+    meta = made.metadata
+    write_bag(out, made.transitions, args.storage, meta, args.rows_per_message, made.times_ns)
+    if args.save_agent and made.expert is not None:
+        made.expert.save(args.save_agent)
+        meta["agent"] = str(args.save_agent)
     meta["path"] = str(out)
     meta["storage"] = args.storage
-    _emit(args, meta, f"wrote {out}: {len(transitions)} transitions, {meta['episodes']} episodes, "
+    _emit(args, meta, f"wrote {out}: {len(made.transitions)} transitions, {meta['episodes']} episodes, "
           f"mean return {meta['mean_return']:.1f}, max {meta['max_return']:.0f}")
     return 0
 
@@ -647,7 +654,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "checkpoint (an expert: --checkpoint, epsilon-greedy) (default dqn)")
     p.add_argument("--checkpoint", help="the expert's checkpoint for --policy checkpoint")
     p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment, a data-collection "
+                   "seed of the protocol (default 0)")
+    p.add_argument("--save-agent", metavar="PATH", help="with --policy dqn: write the best snapshot of the behaviour "
+                   "agent (the expert of --policy checkpoint) to PATH")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default mcap)")
     p.add_argument("--rows-per-message", type=int, default=1, help="transitions per message (default 1)")
     p.add_argument("--out", help="bag directory to create (default derived from env, policy, steps)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,10 @@ class BagWriter:
 
     The bag is written under a temporary name and renamed into place on a clean close, so
     an interrupted write never leaves a bag that looks complete.
+
+    A message without an explicit time is stamped with ``clock()`` (nanoseconds; wall-clock
+    ``time.time_ns`` unless a test passes a deterministic one), and every stamp is made strictly
+    later than the one before, so the bag's times are monotone whatever the clock does.
     """
 
     def __init__(
@@ -73,6 +78,7 @@ class BagWriter:
         storage: str = "mcap",
         metadata: dict[str, Any] | None = None,
         qos: Any = None,
+        clock: Callable[[], int] = time.time_ns,
     ) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
@@ -97,30 +103,48 @@ class BagWriter:
         self._conn = self._writer.add_connection(
             TOPIC, MSGTYPE, typestore=typestore, offered_qos_profiles=[qos or reliable_qos()]
         )
-        self._time_ns = 0
+        self._clock = clock
+        self._time_ns = -1
         self.messages = 0
         self.rows = 0
 
+    def _stamp(self, timestamp_ns: int | None) -> int:
+        """``timestamp_ns`` (or the clock's time), moved past the previous message's stamp."""
+        wanted = int(timestamp_ns) if timestamp_ns is not None else int(self._clock())
+        self._time_ns = max(wanted, self._time_ns + 1)
+        return self._time_ns
+
     def write_rows(self, rows: np.ndarray, timestamp_ns: int | None = None) -> None:
-        """One message holding ``rows`` (N >= 1)."""
+        """One message holding ``rows`` (N >= 1), stamped ``timestamp_ns`` (default: now)."""
         rows = np.atleast_2d(rows)
-        self._time_ns = timestamp_ns if timestamp_ns is not None else self._time_ns + 1_000_000
+        self._stamp(timestamp_ns)
         self._writer.write(self._conn, self._time_ns, serialize_float32_multiarray_cdr(rows))
         self.messages += 1
         self.rows += rows.shape[0]
 
     def write_raw(self, cdr: bytes, n_rows: int, timestamp_ns: int) -> None:
         """One already-serialised (and validated) message of ``n_rows`` transitions."""
-        self._time_ns = max(timestamp_ns, self._time_ns + 1)
+        self._stamp(timestamp_ns)
         self._writer.write(self._conn, self._time_ns, cdr)
         self.messages += 1
         self.rows += n_rows
 
-    def write(self, transitions: Transitions, rows_per_message: int = 1) -> None:
-        """All ``transitions``, ``rows_per_message`` per message."""
+    def write(
+        self,
+        transitions: Transitions,
+        rows_per_message: int = 1,
+        timestamps_ns: np.ndarray | None = None,
+    ) -> None:
+        """All ``transitions``, ``rows_per_message`` per message. With ``timestamps_ns`` (one
+        per transition: when it happened) a message is stamped with the time of its last row,
+        else with the clock's time as it is written.
+        """
         rows = transitions.to_rows()
+        if timestamps_ns is not None and len(timestamps_ns) != rows.shape[0]:
+            raise BagError(f"{self.path}: {len(timestamps_ns)} timestamps for {rows.shape[0]} transitions")
         for start in range(0, rows.shape[0], rows_per_message):
-            self.write_rows(rows[start : start + rows_per_message])
+            stop = min(start + rows_per_message, rows.shape[0])
+            self.write_rows(rows[start:stop], None if timestamps_ns is None else int(timestamps_ns[stop - 1]))
 
     def close(self) -> Path:
         """Finish the bag and move it into place."""
@@ -153,10 +177,14 @@ def write_bag(
     storage: str = "mcap",
     metadata: dict[str, Any] | None = None,
     rows_per_message: int = 1,
+    timestamps_ns: np.ndarray | None = None,
+    clock: Callable[[], int] = time.time_ns,
 ) -> Path:
-    """Write ``transitions`` as a new bag; returns its path."""
-    with BagWriter(path, storage, metadata) as writer:
-        writer.write(transitions, rows_per_message)
+    """Write ``transitions`` as a new bag; returns its path. Messages are stamped with
+    ``timestamps_ns`` (one per transition, see ``BagWriter.write``) or by ``clock``.
+    """
+    with BagWriter(path, storage, metadata, clock=clock) as writer:
+        writer.write(transitions, rows_per_message, timestamps_ns)
     return Path(path)
 
 
