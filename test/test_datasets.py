@@ -4,6 +4,7 @@ collection, and the study's dataset table."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -50,3 +51,75 @@ def test_collect_refuses_a_seed_outside_the_collection_range(tmp_path, capsys, s
                  "--quiet"]) == 2
     assert "data-collection seed" in capsys.readouterr().err
     assert not out.exists()
+
+
+# ---- the study's datasets ---------------------------------------------------------------
+
+from cq2l_ros.datasets import (  # noqa: E402
+    AGENT_SUFFIX,
+    agent_path,
+    all_dataset_specs,
+    dataset_specs,
+    ensure_dataset,
+    find_spec,
+)
+
+
+def test_every_environment_has_random_three_recipe_seeds_and_expert():
+    for env_id, short, collector in [("CartPole-v0", "cartpole", "dqn"), ("Acrobot-v1", "acrobot", "dqn"),
+                                     ("MountainCar-v0", "mountaincar", "energy")]:
+        specs = dataset_specs(env_id)
+        assert [s.name for s in specs] == [f"{short}/random"] + [f"{short}/{collector}-s{i}" for i in (1, 2, 3)] + [
+            f"{short}/expert"]
+        assert all(s.env_id == env_id and s.steps == 100_000 for s in specs)
+        assert [s.epsilon for s in specs] == [1.0, 0.3, 0.3, 0.3, 0.05]
+    specs = all_dataset_specs()
+    assert len({(s.env_id, s.seed) for s in specs}) == len(specs)  # no two datasets share an episode
+    assert all(0 <= s.seed < protocol.COLLECTION_END for s in specs)
+    assert find_spec("cartpole/expert").source == "cartpole/dqn-s1"
+    with pytest.raises(ValueError, match="unknown dataset"):
+        find_spec("cartpole/nope")
+
+
+def test_ensure_dataset_collects_once_with_provenance(tmp_path):
+    spec = replace(find_spec("mountaincar/energy-s2"), steps=400)
+    before = time.time_ns()
+    path = ensure_dataset(spec, tmp_path)
+    assert path == tmp_path / "mountaincar" / "energy-s2"
+    contents = read_bag(path, obs_dim=2, n_actions=3)
+    meta = contents.metadata
+    assert len(contents.transitions) == 400
+    assert meta["dataset"] == "mountaincar/energy-s2" and meta["behavior"] == "energy"
+    assert meta["behavior_seed"] == 2 and meta["seed"] == 2 and meta["epsilon"] == 0.3 and meta["steps"] == 400
+    assert meta["episodes"] == len(contents.transitions.episode_returns()) and meta["mean_return"] <= meta["max_return"]
+    assert meta["package_version"] and meta["collection_seed_checked"] is True
+    assert before <= _bag_times(path)[0]
+    stamp = path.stat().st_mtime_ns
+    assert ensure_dataset(spec, tmp_path) == path and path.stat().st_mtime_ns == stamp  # not collected again
+
+
+def test_expert_replays_the_best_snapshot_of_its_source_agent(tmp_path):
+    spec = replace(find_spec("cartpole/expert"), steps=300)
+    path = ensure_dataset(spec, tmp_path)
+    source = tmp_path / "cartpole" / "dqn-s1"
+    assert source.is_dir() and (tmp_path / "cartpole" / ("dqn-s1" + AGENT_SUFFIX)).is_file()
+    meta = read_bag(path).metadata
+    assert meta["behavior"] == "checkpoint" and meta["expert_of"] == "cartpole/dqn-s1" and meta["epsilon"] == 0.05
+    assert meta["behavior_checkpoint"] == "cartpole/dqn-s1" + AGENT_SUFFIX
+    source_meta = read_bag(source).metadata
+    assert source_meta["best_snapshot_steps"] in {int(k) for k in source_meta["snapshot_scores"]}
+    assert agent_path(find_spec("cartpole/dqn-s1"), tmp_path).is_file()
+
+
+def test_an_interrupted_collection_leaves_nothing_and_is_redone(tmp_path):
+    spec = replace(find_spec("cartpole/random"), steps=3000)
+
+    def interrupt(done, total):
+        if done == 2000:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        ensure_dataset(spec, tmp_path, interrupt)
+    assert not spec.path(tmp_path).exists()
+    assert list(tmp_path.rglob("*")) in ([], [tmp_path / "cartpole"])  # no partial bag left behind
+    assert len(read_bag(ensure_dataset(spec, tmp_path)).transitions) == 3000
