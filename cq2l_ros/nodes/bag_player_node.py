@@ -6,7 +6,8 @@ streams the messages out as they are published, and neither holds the bag in mem
 many per second; ``rate`` = 0 plays as fast as the subscribers take it without loss: reliable keep-all
 QoS on both ends (samples wait in the reader's history, never overwritten), ``chunk``
 messages per timer tick, and at the end the player waits until every subscriber has
-acknowledged everything before it exits.
+acknowledged everything before it exits. ``rate``, ``chunk``, ``wait_for_subscribers`` and
+``ack_timeout`` may change while it plays (``ros2 param set``).
 """
 
 from __future__ import annotations
@@ -19,20 +20,26 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray
 
 from cq2l_ros.data.bags import BagError, iter_bag_messages, scan_bag
-from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, RCLError, declare, run
+from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, Param, RCLError, declare_parameters, run
 
 
 class BagPlayerNode(Node):
     """Publishes a bag's messages (CDR bytes as stored) and exits."""
 
+    PARAMETERS = (
+        Param("bag", "", "bag folder or .mcap/.db3 file to play (required)"),
+        Param("rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0, live=True,
+              attribute="rate", on_change=lambda node, _rate: node.start_timer()),
+        Param("chunk", 50, "messages per timer tick when rate = 0", minimum=1, live=True, attribute="chunk"),
+        Param("wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0, live=True,
+              attribute="wait_for"),
+        Param("ack_timeout", 60.0, "seconds to wait for the final acknowledgements", minimum=0.1, live=True,
+              attribute="ack_timeout"),
+    )
+
     def __init__(self, **kwargs) -> None:
         super().__init__("bag_player_node", **kwargs)
-        bag = declare(self, "bag", "", "bag folder or .mcap/.db3 file to play (required)")
-        self.rate = declare(self, "rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0)
-        self.chunk = declare(self, "chunk", 50, "messages per timer tick when rate = 0", minimum=1)
-        self.wait_for = declare(self, "wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0)
-        self.ack_timeout = declare(self, "ack_timeout", 60.0, "seconds to wait for the final acknowledgements",
-                                   minimum=0.1)
+        bag = declare_parameters(self, self.PARAMETERS)["bag"]
         if not bag:
             raise ValueError("parameter bag: a bag is required")
         try:
@@ -51,6 +58,16 @@ class BagPlayerNode(Node):
         self.backoffs = 0
         self.started = 0.0
         self.get_logger().info(f"playing {bag}: {self.total_messages} messages, {self.total_rows} transitions")
+        self.timer = None
+        self.start_timer()
+
+    def start_timer(self) -> None:
+        """(Re)start the publishing timer at the period ``rate`` asks for (a live change of rate)."""
+        if self.timer is not None:
+            if self.timer.is_canceled():  # finished: a late change of rate starts nothing
+                return
+            self.timer.cancel()
+            self.destroy_timer(self.timer)
         self.timer = self.create_timer(1.0 / self.rate if self.rate > 0 else 0.01, self.on_timer)
 
     def on_timer(self) -> None:

@@ -1,6 +1,7 @@
 """bag_recorder_node: records cq2l/transitions to a rosbag2 bag (MCAP or sqlite3).
 
-Messages are stored as received (CDR bytes); each is validated against the transition
+Messages are stored as received (CDR bytes), stamped with the node clock (ROS time: sim time
+from ``/clock`` with ``use_sim_time``); each is validated against the transition
 contract first, and an invalid one is counted and not recorded. The publishers' offered QoS
 goes into the bag's metadata. The bag appears under its name only when recording ends
 cleanly (Ctrl-C, SIGTERM, or ``max_messages`` reached), so a half-written bag never looks
@@ -8,8 +9,6 @@ complete.
 """
 
 from __future__ import annotations
-
-import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
@@ -24,7 +23,8 @@ from cq2l_ros.nodes.common import (
     DIAGNOSTICS_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
-    declare,
+    Param,
+    declare_parameters,
     diagnostic_array,
     run,
 )
@@ -48,18 +48,22 @@ def rosbags_qos(profile):
 class BagRecorderNode(Node):
     """Writes every valid transitions message to one bag."""
 
+    PARAMETERS = (
+        Param("output", "", "bag folder to create (required; must not exist)", attribute="output"),
+        Param("storage", "mcap", "storage plugin", choices=STORAGES, attribute="storage"),
+        Param("max_messages", 0, "stop after this many messages (0: until shut down); a value already "
+              "reached stops at the next message", minimum=0, live=True, attribute="max_messages"),
+        Param("obs_dim", 0, "observation length to enforce (0: from the first message)", minimum=0,
+              attribute="obs_dim"),
+        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
+              attribute="warn_period"),
+    )
+
     def __init__(self, **kwargs) -> None:
         super().__init__("bag_recorder_node", **kwargs)
-        self.output = declare(self, "output", "", "bag folder to create (required; must not exist)")
-        self.storage = declare(self, "storage", "mcap", "storage plugin: mcap or sqlite3")
-        self.max_messages = declare(self, "max_messages", 0, "stop after this many messages (0: until shut down)",
-                                    minimum=0)
-        self.obs_dim = declare(self, "obs_dim", 0, "observation length to enforce (0: from the first message)",
-                               minimum=0)
+        declare_parameters(self, self.PARAMETERS)
         if not self.output:
             raise ValueError("parameter output: a bag folder is required")
-        if self.storage not in STORAGES:
-            raise ValueError(f"parameter storage: must be one of {STORAGES}, got {self.storage!r}")
         self.writer: BagWriter | None = None
         self.closed: BagWriter | None = None
         self.rejected = 0
@@ -85,7 +89,7 @@ class BagRecorderNode(Node):
             self.obs_dim = self.obs_dim or (rows.shape[1] - 4) // 2
         except CodecError as err:
             self.rejected += 1
-            self.get_logger().warning(f"message not recorded: {err}", throttle_duration_sec=5.0)
+            self.get_logger().warning(f"message not recorded: {err}", throttle_duration_sec=self.warn_period)
             return
         if self.writer is None:
             try:
@@ -95,7 +99,8 @@ class BagRecorderNode(Node):
                 self.exit_code = 2
                 self.done.set_result(None)
                 return
-        self.writer.write_raw(bytes(raw), rows.shape[0], time.time_ns())
+        # The node clock: ROS time, so sim time (use_sim_time and /clock) is honoured.
+        self.writer.write_raw(bytes(raw), rows.shape[0], self.get_clock().now().nanoseconds)
         if self.max_messages and self.writer.messages >= self.max_messages and not self.done.done():
             self.done.set_result(None)
 

@@ -3,24 +3,30 @@
 from __future__ import annotations
 
 import sys
+import textwrap
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
 
 from cq2l_ros.quantum.backend import raised_by_interrupt
 
 #: What rclpy raises when a signal shuts the context down while the executor builds its wait set.
 RCLError = _rclpy.RCLError
+#: What rcl raises for arguments after --ros-args it does not know, or cannot parse.
+UnknownROSArgsError = _rclpy.UnknownROSArgsError
+RCLInvalidROSArgsError = _rclpy.RCLInvalidROSArgsError
 
 #: Relative names: in the root namespace they resolve to the contract's /cq2l/... topics.
 TRANSITIONS_TOPIC = "cq2l/transitions"
@@ -59,39 +65,158 @@ ANSWER_QOS = QoSProfile(depth=ANSWER_DEPTH, reliability=ReliabilityPolicy.RELIAB
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
+@dataclass(frozen=True)
+class Param:
+    """One node parameter: the single source of its declaration, its validation and its ``--help`` line.
+
+    ``live`` parameters take effect on ``ros2 param set``: the value is checked (type and
+    range by rclpy from the descriptor, ``choices`` and ``convert`` here), then stored in the
+    node attribute ``attribute`` (if given) and handed to ``on_change(node, value)`` (if
+    given). Every other parameter is declared read-only, so a set is refused with a reason.
+    ``convert`` turns the raw value into the one used (e.g. a noise string into a model) and
+    raises ``ValueError`` with a reason to refuse it; it runs at start and on every set.
+    """
+
+    name: str
+    default: Any
+    description: str
+    minimum: float | None = None
+    maximum: float | None = None
+    choices: tuple[str, ...] = ()
+    live: bool = False
+    attribute: str | None = None
+    convert: Callable[[Any], Any] | None = None
+    on_change: Callable[[Any, Any], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.live and self.attribute is None and self.on_change is None:
+            raise TypeError(f"live parameter {self.name} needs an attribute or an on_change to take effect")
+
+    @property
+    def type(self) -> Parameter.Type:
+        """The ROS parameter type (an empty list default is a string array)."""
+        if isinstance(self.default, list) and not self.default:
+            return Parameter.Type.STRING_ARRAY
+        return Parameter.Type.from_parameter_value(self.default)
+
+    def check(self, value: Any) -> Any:
+        """The value to use, after the checks rclpy's descriptor does not make; ``ValueError`` if refused."""
+        if self.choices and value not in self.choices:
+            raise ValueError(f"parameter {self.name}: must be one of {', '.join(self.choices)}, got {value!r}")
+        if self.convert is None:
+            return value
+        try:
+            return self.convert(value)
+        except ValueError as err:
+            raise ValueError(f"parameter {self.name}: {err}") from None
+
+    def range_text(self) -> str:
+        """The allowed values in words ('' if any value of the type is)."""
+        if self.choices:
+            return "one of: " + ", ".join(self.choices)
+        return " and ".join(b for b in (f">= {self.minimum}" if self.minimum is not None else "",
+                                        f"<= {self.maximum}" if self.maximum is not None else "") if b)
+
+    def descriptor(self) -> ParameterDescriptor:
+        """The ``ParameterDescriptor``: description, range, read-only unless live."""
+        descriptor = ParameterDescriptor(description=self.description, read_only=not self.live,
+                                         additional_constraints=self.range_text() if self.choices else "")
+        low, high, kind = self.minimum, self.maximum, self.type
+        if low is None and high is None:
+            return descriptor
+        if kind == Parameter.Type.INTEGER:
+            descriptor.integer_range = [IntegerRange(
+                from_value=int(low if low is not None else -(2**31)),
+                to_value=int(high if high is not None else 2**31 - 1), step=0,
+            )]
+        elif kind == Parameter.Type.DOUBLE:
+            descriptor.floating_point_range = [FloatingPointRange(
+                from_value=float(low if low is not None else -1e300),
+                to_value=float(high if high is not None else 1e300), step=0.0,
+            )]
+        return descriptor
+
+
+#: Parameters rclpy declares and manages itself (it applies use_sim_time on a set).
+RCLPY_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def declare_parameters(node: Node, specs: Sequence[Param], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Declare ``specs`` on ``node`` (``defaults`` replace a spec's default, e.g. one read from a
+    checkpoint) and return their values by name, after ``Param.check``; each spec with an
+    ``attribute`` also sets it on the node. The first call registers the one set-parameters
+    callback that validates and applies live changes. A value of the wrong type or outside
+    the range (from a params file, ``-p`` or a launch file) is a ``ValueError`` with a one-line
+    reason, which ``run`` reports with exit code 2.
+    """
+    table: dict[str, Param] | None = getattr(node, "_cq2l_parameters", None)
+    if table is None:
+        table = {}
+        node._cq2l_parameters = table
+        node.add_on_set_parameters_callback(lambda params: _on_set_parameters(node, table, params))
+    values = {}
+    for spec in specs:
+        default = (defaults or {}).get(spec.name, spec.default)
+        limits = (spec.minimum, spec.maximum)
+        kind = Parameter.Type.STRING_ARRAY if isinstance(default, list) and not default else default
+        value = _declare(node, spec.name, kind, spec.descriptor(), limits).value
+        if spec.type == Parameter.Type.STRING_ARRAY:
+            value = list(value) if value is not None else []
+        value = spec.check(value)
+        table[spec.name] = spec
+        if spec.attribute is not None:
+            setattr(node, spec.attribute, value)
+        values[spec.name] = value
+    return values
+
+
+def _on_set_parameters(node: Node, table: dict[str, Param], params: list[Parameter]) -> SetParametersResult:
+    """Refuse a set that is not live or not valid, naming why; else apply all of it (all or nothing)."""
+    accepted = []
+    for param in params:
+        if not node.has_parameter(param.name) or param.name in RCLPY_PARAMETERS:
+            continue  # being declared (checked by declare_parameters), or rclpy's own
+        spec = table.get(param.name)
+        if spec is None or not spec.live:
+            return SetParametersResult(successful=False, reason=f"parameter {param.name} is read-only: fixed at start")
+        try:
+            accepted.append((spec, spec.check(param.value)))
+        except ValueError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+    for spec, value in accepted:
+        if spec.attribute is not None:
+            setattr(node, spec.attribute, value)
+        if spec.on_change is not None:
+            spec.on_change(node, value)
+        node.get_logger().info(f"parameter {spec.name} set to {value!r}")
+    return SetParametersResult(successful=True)
+
+
 def declare(
     node: Node,
     name: str,
     default: Any,
     description: str,
-    read_only: bool = False,
+    read_only: bool = True,
     minimum: float | None = None,
     maximum: float | None = None,
     additional: str = "",
 ) -> Any:
-    """Declare a parameter with a descriptor (and range) and return its value.
+    """Declare one parameter with a descriptor (and range) and return its value.
 
-    A value of the wrong type or outside the range (from a params file, ``-p`` or a launch
-    file) is a ``ValueError`` with a one-line reason, which ``run`` reports with exit code 2.
+    A parameter declared here is read-only unless ``read_only=False`` (and then a set is
+    stored but nothing reads it again: live parameters belong in a ``Param`` table).
+    A value of the wrong type or outside the range is a ``ValueError`` with a one-line reason.
     """
-    descriptor = ParameterDescriptor(description=description, read_only=read_only, additional_constraints=additional)
-    if isinstance(default, list) and not default:  # an empty list does not say its type
-        value = _declare(node, name, Parameter.Type.STRING_ARRAY, descriptor, (minimum, maximum)).value
+    spec = Param(name, default, description, minimum=minimum, maximum=maximum)
+    descriptor = spec.descriptor()
+    descriptor.read_only = read_only
+    descriptor.additional_constraints = additional
+    kind = Parameter.Type.STRING_ARRAY if spec.type == Parameter.Type.STRING_ARRAY else default
+    value = _declare(node, name, kind, descriptor, (minimum, maximum)).value
+    if spec.type == Parameter.Type.STRING_ARRAY:
         return list(value) if value is not None else []
-    if minimum is not None or maximum is not None:
-        if isinstance(default, bool):
-            pass
-        elif isinstance(default, int):
-            descriptor.integer_range = [IntegerRange(
-                from_value=int(minimum if minimum is not None else -(2**31)),
-                to_value=int(maximum if maximum is not None else 2**31 - 1), step=0,
-            )]
-        elif isinstance(default, float):
-            descriptor.floating_point_range = [FloatingPointRange(
-                from_value=float(minimum if minimum is not None else -1e300),
-                to_value=float(maximum if maximum is not None else 1e300), step=0.0,
-            )]
-    return _declare(node, name, default, descriptor, (minimum, maximum)).value
+    return value
 
 
 #: How a parameter type is named in errors.
@@ -151,15 +276,71 @@ def float_array_msg(values, label: str):
     return msg
 
 
+HELP_FLAGS = frozenset({"-h", "--help"})
+
+
+def _ros_args_error(err: Exception) -> str:
+    """The reason rcl gives, in one line, without its C source locations."""
+    if isinstance(err, UnknownROSArgsError):
+        unknown = str(err).strip("[]").replace("'", "")
+        return f"unknown ROS argument(s) after --ros-args: {unknown}"
+    text = str(err).split(", at /")[0]
+    return text.replace("Failed to parse ROS arguments: ", "malformed ROS arguments: ")
+
+
+def _type_name(kind: Parameter.Type) -> str:
+    return kind.name.lower().replace("_array", " array")
+
+
+def node_help(node_factory: Callable[..., Node]) -> str:
+    """A node's usage, purpose and parameters (type, default, range, live or read-only,
+    description), from the same ``PARAMETERS`` table the node declares.
+    """
+    module = sys.modules.get(getattr(node_factory, "__module__", ""))
+    program = (module.__name__ if module else "node").rsplit(".", 1)[-1]
+    doc = (module.__doc__ or "").strip() if module else ""
+    summary = doc.split("\n\n")[0].split(": ", 1)[-1].replace("\n", " ") if doc else ""
+    summary = summary[:1].upper() + summary[1:]
+    lines = [f"usage: {program} [-h] [--ros-args -p NAME:=VALUE ... --params-file FILE -r FROM:=TO ...]", ""]
+    if summary:
+        lines += textwrap.wrap(summary, 96) + [""]
+    specs: Sequence[Param] = getattr(node_factory, "PARAMETERS", ())
+    lines.append("parameters (live: takes effect on `ros2 param set`; read-only: fixed at start, a set is refused):")
+    for spec in specs:
+        default = spec.default if not isinstance(spec.default, str) else repr(spec.default)
+        facts = [_type_name(spec.type), f"default {default}", spec.range_text(), "live" if spec.live else "read-only"]
+        lines.append(f"  {spec.name} ({', '.join(f for f in facts if f)})")
+        lines += textwrap.wrap(spec.description, 92, initial_indent="      ", subsequent_indent="      ")
+    lines += ["", "Also rclpy's use_sim_time (bool, default False): take time from /clock."]
+    return "\n".join(lines)
+
+
 def run(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """The Jazzy main idiom: init, spin until Ctrl-C / SIGTERM / shutdown, clean up.
+
+    ``-h`` / ``--help`` (anywhere, also after ``--ros-args``) prints ``node_help`` and returns
+    0 without starting the node; unknown or malformed ROS arguments, and arguments that are
+    not ROS arguments, are a one-line error and exit code 2.
 
     A node may define ``on_shutdown()`` (called once, before destruction), ``exit_code``, and
     ``done`` (an ``rclpy.task.Future``; spinning stops when it completes). Exit codes: 2 for a
     ``ValueError`` while the node is built (bad parameters or inputs, one line), 1 for any
     exception while it runs (with its traceback: a bug, not a bad start).
     """
-    rclpy.init(args=args if args is not None else sys.argv)
+    args = list(args if args is not None else sys.argv)
+    if HELP_FLAGS & set(args[1:]):  # anywhere, also after --ros-args (rcl would refuse it)
+        print(node_help(node_factory))
+        return 0
+    try:
+        extra = remove_ros_args(args)[1:]
+    except (UnknownROSArgsError, RCLInvalidROSArgsError) as err:
+        print(f"error: {_ros_args_error(err)} (see --help)", file=sys.stderr)
+        return 2
+    if extra:
+        print(f"error: unrecognised argument(s): {' '.join(extra)} (parameters go after --ros-args as "
+              f"-p name:=value; see --help)", file=sys.stderr)
+        return 2
+    rclpy.init(args=args)
     node = None
     code = 0
     try:

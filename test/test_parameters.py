@@ -1,0 +1,139 @@
+"""Live reconfiguration through the parameter services, and the node clock of the recorder.
+
+A second node calls each node's ``set_parameters`` / ``get_parameters`` services, as
+``ros2 param set`` / ``get`` do: a live change takes effect, a value out of range or of the
+wrong type is refused with a reason and changes nothing, a read-only parameter is refused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from rosutil import Graph
+from std_msgs.msg import Float32MultiArray
+from test_bags import make_transitions
+
+from cq2l_ros.data.bags import iter_bag_messages, write_bag
+from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
+from cq2l_ros.nodes.common import TRANSITIONS_QOS
+
+
+@pytest.fixture
+def graph():
+    g = Graph()
+    yield g
+    g.close()
+
+
+def params(**values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+class ParamClient:
+    """What ``ros2 param set`` / ``get`` do: calls to a node's parameter services."""
+
+    def __init__(self, graph: Graph, target: str) -> None:
+        self.graph = graph
+        self.node = graph.node(f"param_client_{target}")
+        self.set_client = self.node.create_client(SetParameters, f"/{target}/set_parameters")
+        self.get_client = self.node.create_client(GetParameters, f"/{target}/get_parameters")
+        assert graph.spin_until(lambda: self.set_client.service_is_ready() and self.get_client.service_is_ready())
+
+    def _call(self, client, request):
+        future = client.call_async(request)
+        assert self.graph.spin_until(future.done, 10)
+        return future.result()
+
+    def set(self, **values):
+        """The one ``SetParametersResult`` of setting ``values`` (one parameter per call, as ros2 param set)."""
+        (name, value), = values.items()
+        response = self._call(self.set_client, SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        return response.results[0]
+
+    def get(self, name: str):
+        response = self._call(self.get_client, GetParameters.Request(names=[name]))
+        return parameter_value_to_python(response.values[0])
+
+
+def publish_rows(graph: Graph, pub, n: int) -> None:
+    for i in range(n):
+        pub.publish(serialize_float32_multiarray_cdr(make_transitions(1, seed=i).to_rows()))
+
+
+# ---- bag_recorder_node ---------------------------------------------------------------------------
+
+
+def test_recorder_max_messages_is_live_and_read_only_parameters_are_refused(graph, tmp_path):
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
+
+    out = tmp_path / "bag"
+    recorder = graph.add(BagRecorderNode(context=graph.context, parameter_overrides=params(output=str(out))))
+    client = ParamClient(graph, "bag_recorder_node")
+
+    refused = client.set(max_messages=-1)  # out of range
+    assert not refused.successful and "max_messages" in refused.reason
+    assert recorder.max_messages == 0 and client.get("max_messages") == 0
+    refused = client.set(max_messages=2.5)  # wrong type
+    assert not refused.successful and client.get("max_messages") == 0
+    for name, value in (("output", str(tmp_path / "elsewhere")), ("storage", "sqlite3"), ("obs_dim", 4)):
+        refused = client.set(**{name: value})
+        assert not refused.successful and "read-only" in refused.reason and name in refused.reason
+    assert recorder.output == str(out) and client.get("output") == str(out)
+
+    assert client.set(max_messages=3).successful
+    assert recorder.max_messages == 3 and client.get("max_messages") == 3
+    pub = graph.node("sender").create_publisher(Float32MultiArray, "cq2l/transitions", TRANSITIONS_QOS)
+    assert graph.spin_until(lambda: pub.get_subscription_count() > 0)
+    publish_rows(graph, pub, 5)
+    assert graph.spin_until(recorder.done.done, 10)  # stops at 3, as set at run time
+    assert recorder.writer.messages == 3
+
+
+def test_recorder_stamps_with_the_node_clock_in_sim_time(graph, tmp_path):
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
+
+    out = tmp_path / "bag"
+    recorder = graph.add(BagRecorderNode(context=graph.context, parameter_overrides=params(
+        output=str(out), use_sim_time=True)))
+    sender = graph.node("sim")
+    clock_pub = sender.create_publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    pub = sender.create_publisher(Float32MultiArray, "cq2l/transitions", TRANSITIONS_QOS)
+    assert graph.spin_until(lambda: pub.get_subscription_count() > 0 and clock_pub.get_subscription_count() > 0)
+    stamps = []
+    for seconds in (1234, 1300):
+        clock_pub.publish(Clock(clock=Time(sec=seconds, nanosec=5)))
+        assert graph.spin_until(lambda s=seconds: recorder.get_clock().now().nanoseconds == s * 10**9 + 5)
+        publish_rows(graph, pub, 1)
+        stamps.append(seconds * 10**9 + 5)
+        count = len(stamps)
+        assert graph.spin_until(lambda n=count: recorder.writer is not None and recorder.writer.messages == n)
+    recorder.on_shutdown()
+    assert [t for t, _ in iter_bag_messages(out)] == stamps
+
+
+# ---- bag_player_node -----------------------------------------------------------------------------
+
+
+def test_player_rate_is_live(graph, tmp_path):
+    from cq2l_ros.nodes.bag_player_node import BagPlayerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(40), rows_per_message=1)
+    received = []
+    graph.node("taker").create_subscription(Float32MultiArray, "cq2l/transitions", received.append, TRANSITIONS_QOS)
+    player = graph.add(BagPlayerNode(context=graph.context, parameter_overrides=params(bag=str(bag), rate=1.0)))
+    client = ParamClient(graph, "bag_player_node")
+    assert graph.spin_until(lambda: len(received) >= 1, 10)
+    refused = client.set(rate=-2.0)
+    assert not refused.successful and "rate" in refused.reason and player.rate == 1.0
+    refused = client.set(bag=str(tmp_path / "other"))
+    assert not refused.successful and "read-only" in refused.reason
+    assert client.set(rate=0.0).successful  # 40 messages at 1/s would take 40 s
+    assert graph.spin_until(lambda: player.done.done() and len(received) == 40, 10)
+    assert player.exit_code == 0
+    np.testing.assert_array_equal(np.array([m.data[0] for m in received]), make_transitions(40).obs[:, 0].astype(np.float32))
