@@ -1,9 +1,41 @@
 """gym_bridge_node: plays a gymnasium task through the policy over DDS.
 
-Publishes ``observation``, waits for ``action``, steps the environment, and publishes every
-transition on ``cq2l/transitions`` and each episode's return on ``episode_return``. At the
-end: a summary (mean/std return, action latency percentiles, missing, late and discarded
-answers) in the log, ``/diagnostics`` and optionally a JSON file; then the node exits.
+Two interfaces (parameter ``interface``):
+
+- ``lockstep`` (the default): publishes ``observation``, waits for ``action``, steps the
+  environment, and publishes every transition on ``cq2l/transitions``.
+- ``robot``: the task as a simulated robot with a driver's interface. A timer at ``rate_hz``
+  (default: the task's own time step, 50 Hz for CartPole) applies the newest command received
+  on ``cmd`` (``std_msgs/msg/Float64``, or ``geometry_msgs/msg/Twist`` / ``TwistStamped``
+  ``linear.x`` by ``command_type``), steps the task and publishes the state as
+  ``sensor_msgs/msg/JointState`` on ``joint_states``, stamped by the node clock. The robot does
+  not wait for anyone: a tick with no command newer than the last tick holds the last one and
+  counts as a stale-command tick. Each reset publishes the episode number (``std_msgs/msg/UInt32``,
+  latched) on ``episode``. The tick after a terminal state resets (it applies no command), so
+  the terminal state is published, as a robot's log would show it. Before the first command
+  the robot publishes its start state and waits, up to ``startup_timeout``.
+
+  ========== ===================================== ====================================
+  task       joints (position, velocity)           command u (clipped to [-1, 1])
+  ========== ===================================== ====================================
+  CartPole   ``cart`` (x, x_dot), ``pole``          push of u x 10 N (the task's force):
+             (theta, theta_dot)                     -1 / +1 are the two gym actions,
+                                                    0 no push
+  Acrobot    ``shoulder`` (theta1, dtheta1),        torque: nearest of -1, 0, +1
+             ``elbow`` (theta2, dtheta2)            (the gym actions 0, 1, 2)
+  MountainCar ``car`` (position, velocity)          push: nearest of -1, 0, +1
+  ========== ===================================== ====================================
+
+  The control-loop latency is the node-clock time from the stamp of the state a command
+  answers to the command's arrival: the command's own header stamp when it has one (an
+  answer stamped with its observation), else the newest state published.
+
+Both publish each episode's return on ``episode_return``. At the end: a summary (mean/std
+return, latency percentiles, missing, late and discarded answers in lockstep; stale-command
+ticks in robot mode) in the log, ``/diagnostics`` and optionally a JSON file; then the node
+exits. Reset seeds are the protocol's ``split`` episodes (validation by default) of ``seed``.
+
+The rest of this docstring is about the lockstep interface.
 
 Pairing answers with observations. An ``Int32`` answer names no observation, so pairing is
 correct by construction, given that each observation message gets at most one answer (one
@@ -34,13 +66,15 @@ bridge gives up after ``startup_timeout``.
 from __future__ import annotations
 
 import json
+import math
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from std_msgs.msg import Float32, Float32MultiArray, Int32
+from std_msgs.msg import Float32, Float32MultiArray, Int32, UInt32
 
 from cq2l_ros import protocol
 from cq2l_ros.checkpoint import write_atomic
@@ -60,8 +94,51 @@ from cq2l_ros.nodes.common import (
     float_array_msg,
     run,
 )
+from cq2l_ros.nodes.robot_io import COMMAND_QOS, message_type, now_ns, set_stamp, stamp_of
 
 MODES = ("greedy", "random", "epsilon")
+INTERFACES = ("lockstep", "robot")
+#: Robot mode's command types: each carries the command in ``data`` or ``linear.x``.
+COMMAND_TYPES = ("std_msgs/msg/Float64", "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
+JOINT_STATES_TOPIC = "joint_states"
+COMMAND_TOPIC = "cmd"
+EPISODE_TOPIC = "episode"
+#: The episode number: latched, so a recorder or policy that starts later knows the episode.
+EPISODE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class SimulatedRobot:
+    """A gymnasium classic-control task seen as a robot: named joints and a command in [-1, 1].
+
+    ``joints()`` gives (names, positions, velocities) of the task's physical state (the
+    unwrapped environment's ``state``, in its units); ``action(u)`` turns a command into the
+    gym action, setting CartPole's push force to ``|u|`` of the task's (10 N).
+    """
+
+    #: env id -> joint names, and the indices of each joint's position and velocity in ``state``.
+    JOINTS = {
+        "CartPole-v0": (("cart", "pole"), (0, 2), (1, 3)),
+        "Acrobot-v1": (("shoulder", "elbow"), (0, 1), (2, 3)),
+        "MountainCar-v0": (("car",), (0,), (1,)),
+    }
+
+    def __init__(self, env_id: str, env) -> None:
+        self.env_id, self.env = env_id, env
+        self.names, self._pos, self._vel = self.JOINTS[env_id]
+        self._force = float(env.unwrapped.force_mag) if env_id == "CartPole-v0" else None
+
+    def joints(self) -> tuple[tuple[str, ...], list[float], list[float]]:
+        """Joint names, positions and velocities now."""
+        state = [float(v) for v in self.env.unwrapped.state]
+        return self.names, [state[i] for i in self._pos], [state[i] for i in self._vel]
+
+    def action(self, command: float) -> int:
+        """The gym action applying ``command`` (clipped to [-1, 1]; NaN is no push)."""
+        u = min(1.0, max(-1.0, command)) if command == command else 0.0
+        if self._force is not None:  # CartPole: a push of u times the task's force
+            self.env.unwrapped.force_mag = self._force * abs(u)
+            return int(u > 0)
+        return int(round(u)) + 1  # Acrobot, MountainCar: actions 0, 1, 2 are -1, 0, +1
 
 
 class GymBridgeNode(Node):
@@ -82,16 +159,38 @@ class GymBridgeNode(Node):
                        minimum=0, maximum=protocol.MAX_RUN_SEEDS - 1)
         self.publish_transitions = declare(self, "publish_transitions", True, "publish transitions on cq2l/transitions")
         self.summary_file = declare(self, "summary_file", "", "write the summary as JSON here ('' = don't)")
+        self.split = declare(self, "split", protocol.VALIDATION,
+                             f"the protocol's reset seeds to play: {' or '.join(protocol.SPLITS)}")
+        self.interface = declare(self, "interface", "lockstep",
+                                 "lockstep (observation -> action -> step) or robot (joint_states at rate_hz, "
+                                 "commands on cmd)")
+        self.rate_hz = declare(self, "rate_hz", 0.0, "robot interface: ticks per second (0 = the task's own "
+                               "time step, real time)", minimum=0.0, maximum=100_000.0)
+        self.command_type = declare(self, "command_type", COMMAND_TYPES[0],
+                                    f"robot interface: type of the cmd topic, one of {', '.join(COMMAND_TYPES)}")
         if env_id not in ENVS:
             raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
         if self.mode not in MODES:
             raise ValueError(f"parameter mode: must be one of {MODES}, got {self.mode!r}")
+        if self.split not in protocol.SPLITS:
+            raise ValueError(f"parameter split: must be one of {protocol.SPLITS}, got {self.split!r}")
+        if self.interface not in INTERFACES:
+            raise ValueError(f"parameter interface: must be one of {INTERFACES}, got {self.interface!r}")
+        if self.interface == "robot" and self.mode != "greedy":
+            raise ValueError(f"parameter mode: {self.mode!r} applies to the lockstep interface only; a robot "
+                             "applies the commands it gets")
+        if self.command_type not in COMMAND_TYPES:
+            raise ValueError(f"parameter command_type: must be one of {', '.join(COMMAND_TYPES)}, "
+                             f"got {self.command_type!r}")
         self.env_id, self.spec = env_id, env_spec(env_id)
         self.env = make_env(env_id)
         self.rng = np.random.default_rng(seed)
         self.seed = seed
         self.done = Future()
         self.exit_code = 0
+        if self.interface == "robot":
+            self._start_robot()
+            return
 
         self.obs_pub = self.create_publisher(Float32MultiArray, OBSERVATION_TOPIC, IO_QOS)
         self.transitions_pub = self.create_publisher(Float32MultiArray, TRANSITIONS_TOPIC, TRANSITIONS_QOS)
@@ -131,8 +230,8 @@ class GymBridgeNode(Node):
     # ---- environment ---------------------------------------------------------------------
 
     def _reset(self) -> None:
-        # The protocol's validation episodes: what cq2l train evaluates on, never the test ones.
-        obs, _ = self.env.reset(seed=protocol.episode_seed(protocol.VALIDATION, self.seed, self.episode))
+        # The protocol's validation episodes by default: what cq2l train evaluates on.
+        obs, _ = self.env.reset(seed=protocol.episode_seed(self.split, self.seed, self.episode))
         self.obs = np.asarray(obs, dtype=np.float64)
         self.episode_return = 0.0
 
@@ -238,12 +337,122 @@ class GymBridgeNode(Node):
                 f"(missing: {self.missing})", throttle_duration_sec=5.0)
         self._send(new=False)
 
+    # ---- robot interface ---------------------------------------------------------------------
+
+    def _start_robot(self) -> None:
+        from sensor_msgs.msg import JointState
+
+        self.robot = SimulatedRobot(self.env_id, self.env)
+        self.rate = self.rate_hz or task_rate_hz(self.env)
+        self.joint_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, COMMAND_QOS)
+        self.episode_pub = self.create_publisher(UInt32, EPISODE_TOPIC, EPISODE_QOS)
+        self.return_pub = self.create_publisher(Float32, "episode_return", IO_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command, COMMAND_QOS)
+        self.joint_msg = JointState(name=list(self.robot.names))
+        self.returns, self.latencies = [], []
+        self.steps = self.episode = self.ticks = 0
+        self.stale = 0  # ticks that held the last command: none newer had come since the previous tick
+        self.stale_per_episode: list[int] = []
+        self.episode_stale = 0
+        self.commands = self.rejected_commands = 0
+        self.command: float | None = None  # the newest command; None until one comes
+        self.command_seq = self.applied_seq = 0  # commands received / the one the last tick applied
+        self.state_stamp_ns: int | None = None  # stamp of the newest state published
+        self.reset_due = False
+        self.started = time.monotonic()
+        self.state = "waiting"  # for a first command; then "running"
+        self._reset()
+        self.episode_pub.publish(UInt32(data=0))
+        self._publish_joints()
+        self.create_timer(1.0 / self.rate, self.on_tick)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(f"robot: {self.episodes} episodes of {self.env_id} at {self.rate:g} Hz; "
+                               f"{JOINT_STATES_TOPIC} out, {self.command_type} on {COMMAND_TOPIC} in")
+
+    def _publish_joints(self) -> None:
+        _, self.joint_msg.position, self.joint_msg.velocity = self.robot.joints()
+        self.state_stamp_ns = now_ns(self)
+        set_stamp(self.joint_msg, self.state_stamp_ns)
+        self.joint_pub.publish(self.joint_msg)
+
+    def on_command(self, msg) -> None:
+        """Keep the newest command (applied at the next tick) and its control-loop latency."""
+        if self.state == "finished":
+            return
+        twist = getattr(msg, "twist", msg)  # TwistStamped holds a Twist
+        value = float(msg.data) if hasattr(msg, "data") else float(twist.linear.x)
+        if not math.isfinite(value):
+            self.rejected_commands += 1
+            self.get_logger().warning(f"command {value} ignored: not finite", throttle_duration_sec=5.0)
+            return
+        answered = stamp_of(msg)
+        answered = answered if answered is not None else self.state_stamp_ns
+        if answered is not None:
+            self.latencies.append((now_ns(self) - answered) * 1e-9)
+        self.command, self.command_seq = value, self.command_seq + 1
+        self.commands += 1
+
+    def on_tick(self) -> None:
+        """One control period: apply the newest command, step, publish the state."""
+        if self.state == "finished":
+            return
+        if self.command is None:
+            if time.monotonic() - self.started > self.startup_timeout:
+                self.get_logger().error(f"no command on '{COMMAND_TOPIC}' in {self.startup_timeout:.0f}s")
+                self.exit_code = 1
+                self.finish()
+                return
+            self._publish_joints()  # the start state, until a driver answers it
+            return
+        self.state = "running"
+        self.ticks += 1
+        if self.reset_due:  # the previous tick ended an episode: this one resets the task
+            self.reset_due = False
+            self.applied_seq = self.command_seq  # what came meanwhile answered the terminal state
+            self._reset()
+            self.episode_pub.publish(UInt32(data=self.episode))
+            self._publish_joints()
+            return
+        if self.command_seq == self.applied_seq:
+            self.stale += 1
+            self.episode_stale += 1
+        self.applied_seq = self.command_seq
+        _, reward, terminated, truncated, _ = self.env.step(self.robot.action(self.command))
+        self.steps += 1
+        self.episode_return += float(reward)
+        self._publish_joints()
+        if terminated or truncated:
+            self.returns.append(self.episode_return)
+            self.stale_per_episode.append(self.episode_stale)
+            self.episode_stale = 0
+            self.return_pub.publish(Float32(data=self.episode_return))
+            self.get_logger().info(f"episode {self.episode + 1}/{self.episodes}: return {self.episode_return:.1f}")
+            self.episode += 1
+            if self.episode >= self.episodes:
+                self.finish()
+                return
+            self.reset_due = True
+
     # ---- summary -------------------------------------------------------------------------
 
     def summary(self) -> dict:
-        """Returns, latencies, and missing, late and discarded answers so far."""
+        """Returns, latencies, and missing, late and discarded answers (lockstep) or stale-command
+        ticks (robot) so far.
+        """
         lat = np.array(self.latencies) * 1e3
         pct = {f"latency_p{p}_ms": float(np.percentile(lat, p)) if lat.size else float("nan") for p in (50, 90, 99)}
+        if self.interface == "robot":
+            return {
+                "env_id": self.env_id, "interface": "robot", "split": self.split, "rate_hz": self.rate,
+                "command_type": self.command_type, "episodes": len(self.returns), "steps": self.steps,
+                "ticks": self.ticks, "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
+                "std_return": float(np.std(self.returns)) if self.returns else float("nan"),
+                "returns": self.returns, "stale_command_ticks": self.stale,
+                "stale_ticks_per_episode": self.stale_per_episode, "commands": self.commands,
+                "rejected_commands": self.rejected_commands, **pct,
+                "latency_max_ms": float(lat.max()) if lat.size else float("nan"),
+            }
         return {
             "env_id": self.env_id, "mode": self.mode, "episodes": len(self.returns), "steps": self.steps,
             "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
@@ -259,10 +468,12 @@ class GymBridgeNode(Node):
             return
         self.state = "finished"
         summary = self.summary()
+        counted = (f"stale-command ticks {summary['stale_command_ticks']} of {summary['ticks']}"
+                   if self.interface == "robot" else f"missing answers {summary['missing_answers']}")
         self.get_logger().info(
             f"summary: mean return {summary['mean_return']:.1f} +- {summary['std_return']:.1f} over "
-            f"{summary['episodes']} episodes; action latency p50 {summary['latency_p50_ms']:.3f} ms, "
-            f"p99 {summary['latency_p99_ms']:.3f} ms; missing answers {summary['missing_answers']}"
+            f"{summary['episodes']} episodes; {'control-loop' if self.interface == 'robot' else 'action'} latency "
+            f"p50 {summary['latency_p50_ms']:.3f} ms, p99 {summary['latency_p99_ms']:.3f} ms; {counted}"
         )
         self.publish_diagnostics()
         if self.summary_file:
@@ -273,9 +484,18 @@ class GymBridgeNode(Node):
     def publish_diagnostics(self) -> None:
         """Progress and the running summary."""
         s = self.summary()
-        values = {k: v for k, v in s.items() if k != "returns"}
-        level = DiagnosticStatus.OK if self.missing == 0 else DiagnosticStatus.WARN
+        values = {k: v for k, v in s.items() if k not in ("returns", "stale_ticks_per_episode")}
+        level = DiagnosticStatus.OK if s.get("missing_answers", 0) == 0 else DiagnosticStatus.WARN
         self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: bridge", values, level, self.state))
+
+
+def task_rate_hz(env) -> float:
+    """Ticks per second of real time for a task: 1 / its time step (CartPole 50 Hz, Acrobot 5 Hz),
+    else its rendering rate (MountainCar has no time step: 30 Hz).
+    """
+    unwrapped = env.unwrapped
+    step = getattr(unwrapped, "tau", None) or getattr(unwrapped, "dt", None)
+    return 1.0 / float(step) if step else float(unwrapped.metadata.get("render_fps", 50))
 
 
 def main(args: list[str] | None = None) -> int:

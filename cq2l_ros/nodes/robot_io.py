@@ -1,0 +1,203 @@
+"""Typed robot messages for the nodes: types by name, stamps, the mapping's inputs and command.
+
+The learning core (``cq2l_ros.robot``) knows a mapping's topics, fields and action table but not
+rclpy; this module is the rclpy side of it, so ``policy_node`` and the robot-mode
+``gym_bridge_node`` stay thin:
+
+- ``message_type(name)``: ``pkg/msg/Type`` (or ``pkg/Type``) to the rclpy message class, through
+  ``rosidl_runtime_py`` where it is installed, else by importing ``pkg.msg``; a one-line
+  ``ValueError`` for a type that is not there.
+- ``MappedInputs``: one subscription per observation topic of a mapping, approximate time
+  synchronisation when there are several (``cq2l_ros.robot.sync``), and the observation vector
+  with the stamp it was measured at; a message that lacks a mapped joint or field is counted
+  and skipped.
+- ``MappedCommand``: the command publisher, one message per action plus the safe command,
+  built once; each answer carries the stamp of the observation it answers when the command
+  type has a header.
+- ``MemberValues``: the Q-values of each network of a served policy (their mean is the
+  policy's), for the A/B disagreement that marks an observation out of distribution.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from cq2l_ros.checkpoint import GreedyPolicy
+from cq2l_ros.qfunctions import QuantumEnsemble, QuantumQ
+from cq2l_ros.quantum.density import NoiseModel, noisy_q_values
+
+#: Observations from a robot: best effort, so the subscription matches a sensor driver that
+#: publishes best effort (the sensor-data convention) as well as a reliable one; a control
+#: loop wants the newest sample, not a backlog.
+SENSOR_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: Commands and the robot's own state topics: reliable, shallow (a command superseded by a
+#: newer one is worth nothing).
+COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def message_type(name: str) -> type:
+    """The rclpy message class named ``pkg/msg/Type`` or ``pkg/Type``; ``ValueError`` (one line) if absent."""
+    parts = name.split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3 or parts[1] != "msg" or not all(parts):
+        raise ValueError(f"message type {name!r}: expected 'package/msg/Type'")
+    try:
+        from rosidl_runtime_py.utilities import get_message
+    except ImportError:  # the PyPI wheels do not ship it: import the generated module itself
+        get_message = None
+    try:
+        if get_message is not None:
+            return get_message("/".join(parts))
+        return getattr(importlib.import_module(f"{parts[0]}.msg"), parts[2])
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(f"message type {name!r} is not installed ({type(err).__name__}: {err})") from None
+
+
+def has_header(msg_type: type) -> bool:
+    """Whether messages of ``msg_type`` carry a ``std_msgs/Header``."""
+    return "header" in getattr(msg_type, "_fields_and_field_types", {})
+
+
+def stamp_of(msg: Any) -> int | None:
+    """Header stamp of ``msg`` in nanoseconds, or None for a type without a header."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        return None
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def set_stamp(msg: Any, stamp_ns: int) -> None:
+    """Set ``msg.header.stamp`` (a no-op for a type without a header)."""
+    header = getattr(msg, "header", None)
+    if header is not None:
+        header.stamp.sec, header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+
+
+def now_ns(node: Node) -> int:
+    """The node clock's time in nanoseconds (sim time when ``use_sim_time`` is set)."""
+    return node.get_clock().now().nanoseconds
+
+
+class MappedInputs:
+    """Subscriptions to a mapping's observation topics, turned into observation vectors.
+
+    ``on_observation(obs, stamp_ns)`` gets each observation: one per message with a single
+    input, one per synchronised set with several. ``stamp_ns`` is the newest header stamp of
+    the set (the age of an observation is the age of its freshest part... and its oldest part
+    is within the sync slop of it), or the receive time by the node clock when no input type
+    has a header. ``skipped`` counts messages (or sets) the mapping could not use, by reason.
+    """
+
+    def __init__(self, node: Node, mapping: Any, on_observation: Callable[[np.ndarray, int], None],
+                 qos: QoSProfile = SENSOR_QOS, warn_period: float = 5.0) -> None:
+        from cq2l_ros.robot.mapping import SkipMessage
+        from cq2l_ros.robot.sync import ApproximateTimeSynchronizer
+
+        self._skip_error = SkipMessage
+        self.node, self.mapping, self.on_observation = node, mapping, on_observation
+        self.warn_period = warn_period
+        self.skipped: dict[str, int] = {}
+        self.received = 0
+        topics = [spec.topic for spec in mapping.inputs]
+        self.sync = None
+        if len(topics) > 1:
+            self.sync = ApproximateTimeSynchronizer(topics, mapping.sync.queue_size, mapping.sync.slop)
+        for spec in mapping.inputs:
+            msg_type = message_type(spec.type_name)
+            node.create_subscription(msg_type, spec.topic, self._callback(spec.topic), qos)
+
+    def _callback(self, topic: str) -> Callable[[Any], None]:
+        def callback(msg: Any) -> None:
+            self.received += 1
+            if self.sync is None:
+                self._observe({topic: msg})
+                return
+            stamp = stamp_of(msg)
+            matched = self.sync.add(topic, stamp if stamp is not None else now_ns(self.node), msg)
+            if matched is not None:
+                self._observe(matched)
+
+        return callback
+
+    def _observe(self, messages: dict[str, Any]) -> None:
+        try:
+            obs = self.mapping.observation(messages)
+        except self._skip_error as err:
+            reason = str(err) or "unusable message"
+            self.skipped[reason] = self.skipped.get(reason, 0) + 1
+            self.node.get_logger().warning(f"observation skipped: {reason}", throttle_duration_sec=self.warn_period)
+            return
+        stamps = [s for s in map(stamp_of, messages.values()) if s is not None]
+        self.on_observation(obs, max(stamps) if stamps else now_ns(self.node))
+
+    @property
+    def skipped_total(self) -> int:
+        """Messages (or synchronised sets) skipped, all reasons."""
+        return sum(self.skipped.values())
+
+
+class MappedCommand:
+    """The mapping's command publisher: ``publish(index, stamp_ns)``, ``publish_safe(stamp_ns)``."""
+
+    def __init__(self, node: Node, mapping: Any, qos: QoSProfile = COMMAND_QOS) -> None:
+        from cq2l_ros.robot.mapping import fill_message
+
+        spec = mapping.command
+        msg_type = message_type(spec.type_name)
+        self.node = node
+        self.stamped = has_header(msg_type)
+        # Built once: an answer only sets the stamp on the hot path.
+        self.actions = [fill_message(msg_type(), mapping.command_fields(i)) for i in range(mapping.n_actions)]
+        self.safe = fill_message(msg_type(), mapping.safe_fields())
+        self.publisher = node.create_publisher(msg_type, spec.topic, qos)
+
+    def publish(self, index: int | None, stamp_ns: int) -> None:
+        """Publish action ``index``'s command (None: the safe command), stamped ``stamp_ns`` if it has a header."""
+        msg = self.safe if index is None else self.actions[index]
+        if self.stamped:
+            set_stamp(msg, stamp_ns)
+        self.publisher.publish(msg)
+
+
+class MemberValues:
+    """Q-values of each network of a ``GreedyPolicy``; their mean is ``policy.q_values``.
+
+    Quantum networks are each served by a one-member fused ensemble (the fast path); other
+    kinds through their own ``q_values``.
+    """
+
+    def __init__(self, policy: GreedyPolicy) -> None:
+        self.policy = policy
+        members = policy.members
+        self._fused = [QuantumEnsemble([m]) if isinstance(m, QuantumQ) else None for m in members]
+
+    def __call__(self, obs: np.ndarray, shots: int = 0, rng: np.random.Generator | None = None,
+                 noise: NoiseModel | None = None) -> np.ndarray:
+        """``(M, A)``: row ``m`` is network ``m``'s Q-values of ``obs`` ``(D,)``, read out as
+        ``GreedyPolicy.q_values`` reads each member (exactly, from ``shots``, or under ``noise``).
+        """
+        members = self.policy.members
+        if noise is not None and not noise.is_ideal:
+            rng = rng if rng is not None else np.random.default_rng()
+            return np.stack([noisy_q_values(q, obs, noise, shots, rng) for q in members])
+        if shots > 0:
+            rng = rng if rng is not None else np.random.default_rng()
+            return np.stack([q.sampled_q_values(obs, shots, rng) for q in members])
+        return np.stack([f.q_values(obs) if f is not None else q.q_values(obs) for f, q in zip(self._fused, members)])
+
+
+def disagreement(values: np.ndarray) -> tuple[int, float]:
+    """The greedy action of the mean of ``values`` ``(M, A)`` and the spread (max - min over
+    networks) of that action's value; 0 for a single network.
+    """
+    mean = values.mean(axis=0)
+    action = int(np.argmax(mean))
+    column = values[:, action]
+    return action, float(column.max() - column.min())

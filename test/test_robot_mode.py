@@ -1,0 +1,151 @@
+"""The robot interface end to end over real DDS: the robot-mode gym bridge, policy_node serving
+through a robot mapping, and the safety rules (stale observation, no model, disagreement).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Twist
+from rclpy.parameter import Parameter
+from rosutil import Graph
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32, Float64, UInt32
+
+from cq2l_ros import protocol
+from cq2l_ros.evaluation import make_env
+from cq2l_ros.nodes.robot_io import COMMAND_QOS, SENSOR_QOS
+
+
+@pytest.fixture
+def graph():
+    g = Graph()
+    yield g
+    g.close()
+
+
+def params(**values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def play_directly(controller, episodes: int, env_id: str = "CartPole-v0", split: str = protocol.VALIDATION,
+                  seed: int = 0) -> list[float]:
+    """Returns of ``controller(state) -> command in [-1, 1]`` on the task itself, one command per step
+    (what the robot does when no tick is stale), on the bridge's reset seeds.
+    """
+    from cq2l_ros.nodes.gym_bridge_node import SimulatedRobot
+
+    env = make_env(env_id)
+    robot = SimulatedRobot(env_id, env)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=protocol.episode_seed(split, seed, episode))
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(robot.action(controller(env.unwrapped.state)))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def lean(state) -> float:
+    """A hand-made CartPole controller: push towards the side the pole leans to (returns 30-40)."""
+    return 1.0 if state[2] > 0 else -1.0
+
+
+class Driver:
+    """Answers each joint_states message with ``controller`` of the state, on ``cmd``."""
+
+    def __init__(self, graph: Graph, controller, msg_type=Float64, limit: int | None = None) -> None:
+        self.node = graph.node("driver")
+        self.controller, self.msg_type, self.limit = controller, msg_type, limit
+        self.states: list[JointState] = []
+        self.episodes: list[int] = []
+        self.returns: list[float] = []
+        self.sent = 0
+        self.pub = self.node.create_publisher(msg_type, "cmd", COMMAND_QOS)
+        self.node.create_subscription(JointState, "joint_states", self.on_state, SENSOR_QOS)
+        self.node.create_subscription(UInt32, "episode", lambda m: self.episodes.append(m.data), 10)
+        self.node.create_subscription(Float32, "episode_return", lambda m: self.returns.append(m.data), 10)
+
+    def on_state(self, msg: JointState) -> None:
+        self.states.append(msg)
+        if self.limit is not None and self.sent >= self.limit:
+            return
+        state = [msg.position[0], msg.velocity[0], msg.position[1], msg.velocity[1]]
+        u = self.controller(state)
+        cmd = Float64(data=u) if self.msg_type is Float64 else Twist()
+        if self.msg_type is Twist:
+            cmd.linear.x = u
+        self.pub.publish(cmd)
+        self.sent += 1
+
+
+def test_robot_bridge_publishes_joint_states_and_applies_the_newest_command(graph, tmp_path):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    driver = Driver(graph, lean)
+    summary_file = tmp_path / "summary.json"
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=2, rate_hz=50.0, summary_file=str(summary_file))))
+    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    graph.spin_for(0.2)
+    summary = json.loads(summary_file.read_text())
+    assert summary["interface"] == "robot" and summary["episodes"] == 2 and summary["rate_hz"] == 50.0
+    # The first state is the reset state of the protocol's first validation episode, as joints.
+    env = make_env("CartPole-v0")
+    env.reset(seed=protocol.episode_seed(protocol.VALIDATION, 0, 0))
+    x, x_dot, theta, theta_dot = env.unwrapped.state
+    first = driver.states[0]
+    assert list(first.name) == ["cart", "pole"]
+    np.testing.assert_allclose(first.position, [x, theta])
+    np.testing.assert_allclose(first.velocity, [x_dot, theta_dot])
+    stamps = [s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in driver.states]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert abs(stamps[-1] - bridge.get_clock().now().nanoseconds) < 5 * 10**9  # the node clock
+    assert driver.episodes == [0, 1]
+    assert driver.returns == summary["returns"]
+    # An episode in which every tick had a fresh command is the controller played step by step.
+    direct = play_directly(lean, 2)
+    fresh = [i for i, stale in enumerate(summary["stale_ticks_per_episode"]) if stale == 0]
+    assert fresh, summary  # at 50 Hz an answer takes far less than a tick
+    assert [summary["returns"][i] for i in fresh] == [direct[i] for i in fresh]
+    assert summary["commands"] > 0 and summary["latency_p50_ms"] > 0
+    assert summary["ticks"] == summary["steps"] + 1  # one reset tick between the two episodes
+
+
+def test_robot_bridge_holds_the_last_command_and_counts_stale_ticks(graph):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    driver = Driver(graph, lambda state: 1.0, msg_type=Twist, limit=1)  # one command, then silence
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=3, rate_hz=500.0, command_type="geometry_msgs/msg/Twist")))
+    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    summary = bridge.summary()
+    assert driver.sent == 1 and summary["commands"] == 1
+    assert summary["returns"] == play_directly(lambda state: 1.0, 3)  # the one command, held
+    assert summary["stale_command_ticks"] == summary["steps"] - 1  # only the first step had it fresh
+    assert summary["ticks"] == summary["steps"] + 2
+
+
+def test_robot_bridge_without_a_driver_gives_up_after_the_startup_timeout(graph):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=1, rate_hz=100.0, startup_timeout=0.3)))
+    assert graph.spin_until(lambda: bridge.done.done(), 10)
+    assert bridge.exit_code == 1 and bridge.summary()["episodes"] == 0 and bridge.summary()["ticks"] == 0
+
+
+def test_robot_bridge_refuses_bad_parameters(graph):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    for bad, match in (({"interface": "serial"}, "parameter interface"),
+                       ({"interface": "robot", "mode": "random"}, "parameter mode"),
+                       ({"interface": "robot", "command_type": "std_msgs/msg/String"}, "parameter command_type"),
+                       ({"split": "train"}, "parameter split")):
+        with pytest.raises(ValueError, match=match):
+            GymBridgeNode(context=graph.context, parameter_overrides=params(**bad))
