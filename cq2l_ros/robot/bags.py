@@ -1,0 +1,205 @@
+"""Typed multi-topic rosbag2 bags (any topics, as ``ros2 bag record`` writes them), through rosbags.
+
+:func:`read_messages` reads chosen topics of a bag (a directory with ``metadata.yaml``, or a
+single ``.mcap`` / ``.db3`` file), deserialises each message with the ROS 2 Jazzy typestore and
+yields ``(topic, stamp_ns, msg)`` in time order, ``stamp_ns`` being the bag's (receive) time.
+:class:`TypedBagWriter` writes typed messages with full connection metadata (message definition
+and RIHS01 type hash from the typestore, QoS), so ``ros2 bag info`` and rosbags agree on the
+types; the package metadata goes into ``custom_data`` as in :mod:`cq2l_ros.data.bags`.
+
+Topic names: an absolute name (``/robot/joint_states``) must match exactly; a relative one
+(``joint_states``) matches ``/joint_states``, else the one bag topic ending in ``/joint_states``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from cq2l_ros.data.bags import METADATA_KEY, STORAGES, BagError, _open_storage, parse_bag_metadata, reliable_qos
+from cq2l_ros.robot.mapping import jazzy_typestore
+
+
+class BagMessage(NamedTuple):
+    """One deserialised message of a bag."""
+
+    topic: str
+    stamp_ns: int
+    msg: Any
+
+
+@dataclass
+class BagTopics:
+    """What a bag holds: topic -> message type and count, the package metadata, the storage."""
+
+    types: dict[str, str]
+    counts: dict[str, int]
+    metadata: dict[str, Any]
+    storage: str
+
+
+def _open(path: Path):
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    try:
+        return _open_storage(path)
+    except BagError:
+        raise
+    except Exception as err:  # rosbags raises several error types for damaged files
+        raise BagError(f"{path}: cannot open as a rosbag2 bag (truncated or corrupt?): {err}") from None
+
+
+def bag_topics(path: str | os.PathLike) -> BagTopics:
+    """The topics of a bag with their types and message counts."""
+    path = Path(path)
+    reader, storage, custom = _open(path)
+    try:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts: dict[str, int] = {}
+        for c in reader.connections:
+            counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+        return BagTopics(types, counts, parse_bag_metadata(custom, path), storage)
+    finally:
+        reader.close()
+
+
+def resolve_topic(name: str, available: Mapping[str, str], path: str | os.PathLike = "bag") -> str:
+    """The bag topic ``name`` refers to (see the module docstring); ``BagError`` if none or ambiguous."""
+    if name.startswith("/"):
+        if name in available:
+            return name
+    else:
+        if f"/{name}" in available:
+            return f"/{name}"
+        ends = sorted(t for t in available if t.endswith(f"/{name}"))
+        if len(ends) == 1:
+            return ends[0]
+        if len(ends) > 1:
+            raise BagError(f"{path}: topic {name!r} is ambiguous: {', '.join(ends)}; give the absolute name")
+    raise BagError(f"{path}: no topic {name!r} in the bag (topics: {', '.join(sorted(available)) or 'none'})")
+
+
+def read_messages(
+    path: str | os.PathLike,
+    topics: Mapping[str, str | None] | None = None,
+    typestore: Any = None,
+) -> Iterator[BagMessage]:
+    """Deserialised messages of ``topics`` (name -> expected type, or None for any), in time order.
+
+    Messages carry the name asked for (a relative name stays relative). Without ``topics``
+    every topic is read under its bag name. ``BagError`` for a missing topic, a topic of another
+    type, a type outside the Jazzy message set, or a damaged file.
+    """
+    path = Path(path)
+    typestore = typestore or jazzy_typestore()
+    reader, _, _ = _open(path)
+    count = 0
+    try:
+        available = {c.topic: c.msgtype for c in reader.connections}
+        wanted = dict(topics) if topics is not None else dict.fromkeys(available)
+        names: dict[str, str] = {}  # bag topic -> name asked for
+        for name, expected in wanted.items():
+            topic = resolve_topic(name, available, path)
+            if expected is not None and available[topic] != expected:
+                raise BagError(f"{path}: topic {topic} has type {available[topic]}, the mapping expects {expected}")
+            if available[topic] not in typestore.fielddefs:
+                raise BagError(f"{path}: topic {topic} has type {available[topic]}, not in the ROS 2 Jazzy message set")
+            names[topic] = name
+        conns = [c for c in reader.connections if c.topic in names]
+        for conn, timestamp, raw in reader.messages(conns):
+            count += 1
+            try:
+                msg = typestore.deserialize_cdr(raw, conn.msgtype)
+            except Exception as err:  # noqa: BLE001 - any decoding failure is the bag's
+                raise BagError(f"{path}: message {count} on {conn.topic} cannot be decoded as {conn.msgtype}: "
+                               f"{type(err).__name__}: {err}") from None
+            yield BagMessage(names[conn.topic], int(timestamp), msg)
+    except BagError:
+        raise
+    except Exception as err:  # truncated chunk, bad compression, ...
+        raise BagError(f"{path}: unreadable after {count} messages (truncated or corrupt?): {err}") from None
+    finally:
+        reader.close()
+
+
+class TypedBagWriter:
+    """Writes typed messages on any topics into a new rosbag2 bag (a context manager).
+
+    Like :class:`cq2l_ros.data.bags.BagWriter`, the bag is staged under a hidden name and moved
+    into place on a clean close. Stamps must not go backwards per bag; each is moved past the
+    previous one if needed (rosbag2 readers expect a monotone log).
+    """
+
+    def __init__(self, path: str | os.PathLike, storage: str = "mcap", metadata: dict[str, Any] | None = None,
+                 typestore: Any = None) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        if storage not in STORAGES:
+            raise BagError(f"{path}: storage must be one of {STORAGES}, got {storage!r}")
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagError(f"{self.path}: exists already, not overwriting")
+        self.typestore = typestore or jazzy_typestore()
+        self._staging = self.path.with_name(f".{self.path.name}.partial")
+        if self._staging.exists():
+            shutil.rmtree(self._staging)
+        self._staging.mkdir(parents=True)
+        self._tmp = self._staging / self.path.name
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self._writer = Writer(self._tmp, version=9, storage_plugin=plugin)
+        self._writer.set_custom_data(METADATA_KEY, json.dumps(metadata or {}, sort_keys=True))
+        self._writer.open()
+        self._conns: dict[str, Any] = {}
+        self._time_ns = -1
+        self.messages = 0
+
+    def add_topic(self, topic: str, type_name: str, qos: Any = None) -> None:
+        """Declare ``topic`` (absolute or relative; stored absolute) of ``type_name``."""
+        name = topic if topic.startswith("/") else f"/{topic}"
+        if name in self._conns:
+            raise BagError(f"{self.path}: topic {name} added twice")
+        if type_name not in self.typestore.fielddefs:
+            raise BagError(f"{self.path}: {type_name} is not in the ROS 2 Jazzy message set")
+        self._conns[name] = self._writer.add_connection(
+            name, type_name, typestore=self.typestore, offered_qos_profiles=[qos or reliable_qos(10)]
+        )
+
+    def write(self, topic: str, stamp_ns: int, msg: Any) -> int:
+        """Serialise ``msg`` onto ``topic`` (added first) at ``stamp_ns``; returns the stamp used."""
+        name = topic if topic.startswith("/") else f"/{topic}"
+        conn = self._conns.get(name)
+        if conn is None:
+            raise BagError(f"{self.path}: topic {name} was not added")
+        self._time_ns = max(int(stamp_ns), self._time_ns + 1)
+        self._writer.write(conn, self._time_ns, self.typestore.serialize_cdr(msg, conn.msgtype))
+        self.messages += 1
+        return self._time_ns
+
+    def close(self) -> Path:
+        """Finish the bag and move it into place."""
+        self._writer.close()
+        os.replace(self._tmp, self.path)
+        self._staging.rmdir()
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial bag."""
+        try:
+            self._writer.close()
+        except Exception:  # noqa: BLE001 - the bag is being thrown away
+            pass
+        shutil.rmtree(self._staging, ignore_errors=True)
+
+    def __enter__(self) -> TypedBagWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
