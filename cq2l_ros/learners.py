@@ -5,6 +5,10 @@ The update (paper Eq. 8-10), for the network X being updated with the other netw
     y     = r + gamma * (1 - terminated) * Q_Y(s', argmax_a Q_X(s', a))     (double Q)
     loss  = Huber(Q_X(s, a) - y) + alpha * (logsumexp_a Q_X(s, a) - Q_X(s, a))
 
+Behaviour cloning (``bc``, the sanity baseline of offline RL) is the one learner with another
+objective: an MLP classifier fitted by cross-entropy to the logged actions; its outputs are
+logits, so the same greedy policy (argmax) serves it.
+
 With ``double_q`` the parameter sets A and B take turns as X (A on even steps, B on odd);
 without it there is one online network and a target network copied every
 ``target_update_interval`` updates, and the target is ``max_a Q_target(s', a)``. Time-limit
@@ -84,6 +88,7 @@ class LearnerConfig:
     encoding: str = _setting("linear", "circuit input encoding: RX(lam*s) (the paper's runs) or RX(arctan(lam*s)) (Eq. 5)",
                              choices=("linear", "arctan"))
     double_q: bool = True  # set by the learner preset
+    objective: str = "q_learning"  # q_learning | behavior_cloning (set by the learner preset)
     alpha: float = _setting(0.25, "conservative penalty weight (chosen by the README's sweep); 0 disables it", minimum=0.0)
     gamma: float = _setting(0.99, "discount", minimum=0.0, maximum=1.0)
     batch_size: int = _setting(16, "transitions per update", minimum=1)
@@ -111,6 +116,10 @@ class LearnerConfig:
             setting.check(getattr(self, setting.name))
         if self.schedule_steps < 0:
             raise ValueError(f"schedule_steps must be >= 0, got {self.schedule_steps}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        if self.objective == BEHAVIOR_CLONING and self.double_q:
+            raise ValueError("behaviour cloning trains one network: double_q must be False")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -136,8 +145,12 @@ def settings() -> list[Setting]:
     ]
 
 
+#: Training objectives: the Q-learning update of this module, or behaviour cloning.
+BEHAVIOR_CLONING = "behavior_cloning"
+OBJECTIVES = ("q_learning", BEHAVIOR_CLONING)
+
 #: Settings fixed when training starts: a resumed run that asks for another value is refused.
-FIXED_AT_START = ("env_id", "qfunction", "n_layers", "encoding", "double_q", "mlp_hidden", "lambda_init", "seed")
+FIXED_AT_START = ("env_id", "qfunction", "objective", "n_layers", "encoding", "double_q", "mlp_hidden", "lambda_init", "seed")
 
 
 #: The learners of the paper's comparisons, as overrides of ``LearnerConfig``.
@@ -151,6 +164,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # DiscreteCQL, it learns against a target network, copied every 1000 updates.
     "cql_mlp": {"qfunction": "mlp", "double_q": False, "target_update_interval": 1000},
     "cq2l_single": {"qfunction": "single_qubit"},  # single-qubit CQ2L
+    # Behaviour cloning: a 64-64 ReLU MLP classifier of the logged actions (cross-entropy).
+    "bc": {"objective": BEHAVIOR_CLONING, "qfunction": "mlp", "double_q": False, "alpha": 0.0,
+           "mlp_hidden": (64, 64)},
 }
 
 
@@ -219,6 +235,19 @@ def cq2l_loss_and_grad(
         dq += alpha * softmax / batch
         dq[rows, actions] -= alpha / batch
     return float(np.mean(huber(td, huber_delta))), float(np.mean(gap)), dq
+
+
+def cross_entropy_and_grad(logits: np.ndarray, actions: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Mean cross-entropy of ``actions`` under ``softmax(logits)``, the share of rows whose
+    argmax is the action, and d loss / d logits.
+    """
+    batch = logits.shape[0]
+    rows = np.arange(batch)
+    lse = logsumexp(logits)
+    dlogits = np.exp(logits - lse[:, None])
+    dlogits[rows, actions] -= 1.0
+    accuracy = float(np.mean(np.argmax(logits, axis=1) == actions))
+    return float(np.mean(lse - logits[rows, actions])), accuracy, dlogits / batch
 
 
 def double_q_target(
@@ -308,6 +337,8 @@ class Learner:
     def update(self, batch: Transitions) -> UpdateStats:
         """One gradient step on ``batch``."""
         cfg = self.config
+        if cfg.objective == BEHAVIOR_CLONING:
+            return self._step(*self._cloning_gradients(batch))
         if cfg.double_q:
             x_name, y_name = ("A", "B") if self.updates % 2 == 0 else ("B", "A")
             x, y = self.networks[x_name], self.networks[y_name]
@@ -328,6 +359,15 @@ class Learner:
             targets = batch.rewards + cfg.gamma * (1.0 - batch.terminated) * next_value
         td_loss, gap, dq = cq2l_loss_and_grad(q_s, batch.actions, targets, cfg.alpha, cfg.huber_delta)
         return self._step(x_name, gradients(dq), UpdateStats(td_loss, gap, float(np.mean(q_s))))
+
+    def _cloning_gradients(self, batch: Transitions) -> tuple[str, dict[str, np.ndarray], UpdateStats]:
+        """Behaviour cloning's step on ``batch``: cross-entropy of the logged actions. Its stats
+        report the cross-entropy as ``td_loss`` and the batch accuracy as ``conservative_gap``.
+        """
+        x = self.networks["online"]
+        logits, cache = x.forward(batch.obs, keep=True)
+        loss, accuracy, dlogits = cross_entropy_and_grad(logits, batch.actions)
+        return "online", x.backward(cache, dlogits), UpdateStats(loss, accuracy, float(np.mean(logits)))
 
     def _step(self, x_name: str, grads: dict[str, np.ndarray], stats: UpdateStats) -> UpdateStats:
         """Apply ``grads`` to network ``x_name`` and advance the update count (and the target copy)."""

@@ -130,7 +130,7 @@ def test_presets_configure_the_ablations():
     assert not make_config("vqdqn").double_q and make_config("vqdqn").alpha == 0.0
     assert make_config("cql_mlp").qfunction == "mlp"
     assert make_config("cq2l_single").qfunction == "single_qubit"
-    assert set(PRESETS) == {"cq2l", "cq2l_d", "cq2l_c", "vqdqn", "cql_mlp", "cq2l_single"}
+    assert set(PRESETS) == {"cq2l", "cq2l_d", "cq2l_c", "vqdqn", "cql_mlp", "cq2l_single", "bc"}
     with pytest.raises(ValueError, match="unknown learner"):
         make_config("nope")
     learner = Learner(make_config("cql_mlp"))
