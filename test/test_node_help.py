@@ -17,7 +17,7 @@ from cq2l_ros.data.bags import write_bag
 from cq2l_ros.nodes.common import RCLPY_PARAMETERS
 
 #: module -> node class
-NODES = {"bag_recorder_node": "BagRecorderNode", "bag_player_node": "BagPlayerNode"}
+NODES = {"bag_recorder_node": "BagRecorderNode", "bag_player_node": "BagPlayerNode", "trainer_node": "TrainerNode"}
 
 
 def run_main(module: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:

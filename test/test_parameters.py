@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from rosutil import Graph
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 from test_bags import make_transitions
 
 from cq2l_ros.data.bags import iter_bag_messages, write_bag
@@ -137,3 +137,41 @@ def test_player_rate_is_live(graph, tmp_path):
     assert graph.spin_until(lambda: player.done.done() and len(received) == 40, 10)
     assert player.exit_code == 0
     np.testing.assert_array_equal(np.array([m.data[0] for m in received]), make_transitions(40).obs[:, 0].astype(np.float32))
+
+
+# ---- trainer_node --------------------------------------------------------------------------------
+
+
+def test_trainer_publish_every_and_the_gate_are_live(graph, tmp_path):
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.nodes.common import MODEL_QOS
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(100), rows_per_message=10)
+    trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=1, subscribe=False, publish_every=10**9)))
+    models = []
+    graph.node("listener").create_subscription(String, "cq2l/policy_model", models.append, MODEL_QOS)
+    client = ParamClient(graph, "trainer_node")
+    assert graph.spin_until(lambda: trainer.learner.updates >= 20)
+    assert models == []  # publish_every = 10**9: nothing yet
+
+    refused = client.set(publish_every=0)
+    assert not refused.successful and "publish_every" in refused.reason and trainer.publish_every == 10**9
+    for name, value in (("env_id", "Acrobot-v1"), ("capacity", 5), ("alpha", 0.5), ("max_updates", 7)):
+        refused = client.set(**{name: value})
+        assert not refused.successful and "read-only" in refused.reason, name
+    assert client.get("env_id") == "CartPole-v0" and client.get("max_updates") == 0
+
+    assert client.set(publish_every=7).successful
+    assert graph.spin_until(lambda: len(models) >= 2)
+    assert all(Checkpoint.from_json(m.data).metadata["updates"] % 7 == 0 for m in models)
+
+    assert trainer.gate is None
+    refused = client.set(gate_criterion="nope")
+    assert not refused.successful and "one of" in refused.reason and client.get("gate_criterion") == "fqe"
+    assert client.set(deploy_gate=True).successful and trainer.gate is not None
+    assert trainer.gate.criterion == "fqe"
+    assert client.set(gate_criterion="td").successful and trainer.gate.criterion == "td"
+    assert client.set(gate_tolerance=0.25).successful and trainer.gate.tolerance == 0.25
+    assert client.set(deploy_gate=False).successful and trainer.gate is None

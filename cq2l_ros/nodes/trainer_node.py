@@ -15,6 +15,10 @@ one live message in ``1 / holdout_fraction``), and a new model is published only
 offline score on those transitions (``gate_criterion``, ``selection.DeploymentGate``) is not
 worse than the served model's by more than ``gate_tolerance``; refusals are counted in
 ``/diagnostics``.
+
+Live parameters (``ros2 param set``): ``publish_every``, ``checkpoint_every``,
+``min_transitions``, the update slices, ``warn_throttle`` and the gate's three; the others are
+read-only (``trainer_node --help`` lists them).
 """
 
 from __future__ import annotations
@@ -41,7 +45,8 @@ from cq2l_ros.nodes.common import (
     MODEL_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
-    declare,
+    Param,
+    declare_parameters,
     diagnostic_array,
     run,
 )
@@ -54,63 +59,86 @@ HELD_OUT_CAPACITY = 5000
 UNSET_INT = 0
 
 
-def declare_learner_settings(node: Node, base: LearnerConfig) -> dict:
-    """Declare one parameter per ``LearnerConfig`` setting (description and range from its
-    field, default from ``base``: the preset's, or on resume the checkpoint's) and return
-    the values as config overrides.
+def learner_setting_params(base: LearnerConfig) -> tuple[Param, ...]:
+    """One read-only parameter per ``LearnerConfig`` setting: description, range and choices
+    from its field, default from ``base`` (the preset's, or on resume the checkpoint's).
     """
-    values = {}
+    specs = []
     for setting in settings():
         default = getattr(base, setting.name)
         description = setting.help
+        minimum = setting.minimum
         if setting.default is None:
             default = UNSET_INT if default is None else default
             description += f" ({UNSET_INT}: unset)"
-        additional = f"one of: {', '.join(setting.choices)}" if setting.choices else ""
-        minimum = setting.minimum
-        if setting.default is None and minimum is not None:
-            minimum = min(minimum, UNSET_INT)
-        value = declare(node, setting.name, setting.kind(default), description,
-                        minimum=minimum, maximum=setting.maximum, additional=additional)
-        values[setting.name] = None if setting.default is None and value == UNSET_INT else value
-    return values
+            minimum = min(minimum, UNSET_INT) if minimum is not None else None
+        specs.append(Param(setting.name, setting.kind(default), description, minimum=minimum,
+                           maximum=setting.maximum, choices=tuple(setting.choices or ())))
+    return tuple(specs)
+
+
+def declare_learner_settings(node: Node, base: LearnerConfig) -> dict:
+    """Declare the ``learner_setting_params(base)`` and return the values as config overrides."""
+    values = declare_parameters(node, learner_setting_params(base))
+    unset = {s.name for s in settings() if s.default is None}
+    return {name: None if name in unset and value == UNSET_INT else value for name, value in values.items()}
+
+
+def _gate_changed(node: TrainerNode, _value: object) -> None:
+    node.configure_gate()
+
+
+#: The trainer's own parameters (the learner's follow: ``learner_setting_params``).
+TRAINER_PARAMETERS = (
+    Param("env_id", LearnerConfig.env_id, f"environment: one of {', '.join(ENVS)}"),
+    Param("bags", [], "rosbag2 bags (folders or .mcap/.db3 files) loaded at start"),
+    Param("subscribe", True, "also take transitions from cq2l/transitions", attribute="subscribe"),
+    Param("capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1),
+    Param("min_transitions", 1000, "transitions needed before training", minimum=1, live=True,
+          attribute="min_transitions"),
+    Param("max_updates", 0, "stop training after this many updates (0: never); a linear lr_schedule ends here",
+          minimum=0, attribute="max_updates"),
+    Param("publish_every", 1000, "updates between model messages", minimum=1, live=True, attribute="publish_every"),
+    Param("checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)"),
+    Param("checkpoint_every", 1000, "updates between checkpoints", minimum=1, live=True,
+          attribute="checkpoint_every"),
+    Param("resume", False, "continue from checkpoint_dir/checkpoint.json if present; "
+          "learner parameters set now are applied and logged"),
+    Param("update_slice", 0.002, "seconds of updates per timer tick (one message is taken between ticks)",
+          minimum=0.0005, live=True, attribute="slice_s"),
+    Param("idle_update_slice", 0.02, "seconds of updates per tick while no transitions arrive", minimum=0.0005,
+          live=True, attribute="idle_slice_s"),
+    Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05),
+    Param("warn_throttle", 5.0, "seconds between repeated warnings about rejected messages", minimum=0.0,
+          live=True, attribute="warn_period"),
+    # Off by default: the cheap TD criterion ranked a run's checkpoints in reverse order of their
+    # returns, and gated on it the demo kept serving its 1,000-update model (README, deployment gate).
+    Param("deploy_gate", False, "publish a model only if its offline score on held-out transitions is not worse "
+          "than the served model's (holds data out of training; switched on at run time, it holds out live "
+          "messages from then on)", live=True, attribute="deploy_gate", on_change=_gate_changed),
+    Param("gate_criterion", "fqe", "offline criterion of the gate: fqe (fitted Q evaluation, about a second "
+          "per model) or td (held-out TD error, cheap, poorly correlated with return); a change rescores the "
+          "served model", choices=tuple(CRITERIA), live=True, attribute="gate_criterion", on_change=_gate_changed),
+    Param("gate_tolerance", 0.0, "how much worse than the served model's a score may be and still pass the gate",
+          minimum=0.0, live=True, attribute="gate_tolerance", on_change=_gate_changed),
+    Param("holdout_fraction", protocol.HOLDOUT_FRACTION, "share of the data held out of training for the gate "
+          "(bag episodes; every n-th live message)", minimum=0.01, maximum=0.5),
+)
+#: Declared once a checkpoint to resume from is read: its learner is the default then.
+LEARNER_PARAMETER = Param("learner", "cq2l", f"learner: one of {', '.join(PRESETS)}")
 
 
 class TrainerNode(Node):
     """Owns one learner and one bounded dataset."""
 
+    #: Every parameter, for ``--help`` (the learner's with the cq2l preset's defaults).
+    PARAMETERS = (*TRAINER_PARAMETERS, LEARNER_PARAMETER, *learner_setting_params(make_config("cq2l")))
+
     def __init__(self, **kwargs) -> None:
         super().__init__("trainer_node", **kwargs)
-        env_id = declare(self, "env_id", LearnerConfig.env_id, f"environment: one of {', '.join(ENVS)}")
-        bags = declare(self, "bags", [], "rosbag2 bags (folders or .mcap/.db3 files) loaded at start")
-        self.subscribe = declare(self, "subscribe", True, "also take transitions from cq2l/transitions")
-        capacity = declare(self, "capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1)
-        self.min_transitions = declare(self, "min_transitions", 1000, "transitions needed before training", minimum=1)
-        self.max_updates = declare(self, "max_updates", 0, "stop training after this many updates (0: never); "
-                                   "a linear lr_schedule ends here", minimum=0)
-        self.publish_every = declare(self, "publish_every", 1000, "updates between model messages", minimum=1)
-        ckpt_dir = declare(self, "checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)")
-        self.checkpoint_every = declare(self, "checkpoint_every", 1000, "updates between checkpoints", minimum=1)
-        resume = declare(self, "resume", False, "continue from checkpoint_dir/checkpoint.json if present; "
-                         "learner parameters set now are applied and logged")
-        self.slice_s = declare(self, "update_slice", 0.002,
-                               "seconds of updates per timer tick (one message is taken between ticks)", minimum=0.0005)
-        self.idle_slice_s = declare(self, "idle_update_slice", 0.02,
-                                    "seconds of updates per tick while no transitions arrive", minimum=0.0005)
-        period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
-        # Off by default: the cheap TD criterion ranked a run's checkpoints in reverse order of their
-        # returns, and gated on it the demo kept serving its 1,000-update model (README, deployment gate).
-        deploy_gate = declare(self, "deploy_gate", False, "publish a model only if its offline score on held-out "
-                              "transitions is not worse than the served model's (holds data out of training)")
-        gate_criterion = declare(self, "gate_criterion", "fqe", "offline criterion of the gate: fqe (fitted Q "
-                                 "evaluation, about a second per model) or td (held-out TD error, cheap, poorly "
-                                 "correlated with return)",
-                                 additional=f"one of: {', '.join(CRITERIA)}")
-        gate_tolerance = declare(self, "gate_tolerance", 0.0, "how much worse than the served model's a score "
-                                 "may be and still pass the gate", minimum=0.0)
-        holdout_fraction = declare(self, "holdout_fraction", protocol.HOLDOUT_FRACTION, "share of the data held out "
-                                   "of training for the gate (bag episodes; every n-th live message)",
-                                   minimum=0.01, maximum=0.5)
+        values = declare_parameters(self, TRAINER_PARAMETERS)
+        env_id, bags, capacity, ckpt_dir = values["env_id"], values["bags"], values["capacity"], values["checkpoint_dir"]
+        resume, period, holdout_fraction = values["resume"], values["diagnostics_period"], values["holdout_fraction"]
 
         if env_id not in ENVS:
             raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
@@ -129,7 +157,8 @@ class TrainerNode(Node):
             except CheckpointError as err:
                 raise ValueError(f"cannot resume from {self.checkpoint_path}: {err}") from None
         saved_learner = saved.metadata.get("learner") if saved is not None else None
-        self.learner_name = declare(self, "learner", saved_learner or "cq2l", f"learner: one of {', '.join(PRESETS)}")
+        self.learner_name = declare_parameters(self, (LEARNER_PARAMETER,),
+                                               {"learner": saved_learner or "cq2l"})["learner"]
         if self.learner_name not in PRESETS:
             raise ValueError(f"parameter learner: unknown learner {self.learner_name!r}; known: {', '.join(PRESETS)}")
         if saved_learner and self.learner_name != saved_learner:
@@ -149,9 +178,8 @@ class TrainerNode(Node):
         cfg = self.learner.config
         if cfg.lr_schedule == "linear" and not cfg.schedule_steps:
             self.get_logger().info("lr_schedule linear needs max_updates > 0 to end; learning rates stay constant")
-        if gate_criterion not in CRITERIA:
-            raise ValueError(f"parameter gate_criterion: must be one of {', '.join(CRITERIA)}, got {gate_criterion!r}")
-        self.gate = DeploymentGate(gate_criterion, cfg.gamma, gate_tolerance) if deploy_gate else None
+        self.gate: DeploymentGate | None = None
+        self.configure_gate()
         self.held_out = ReplayBuffer(self.spec.obs_dim, HELD_OUT_CAPACITY)
         self.held_out_every = max(2, round(1.0 / holdout_fraction))  # live messages: one in this many held out
         self.holdout_fraction = holdout_fraction
@@ -189,6 +217,16 @@ class TrainerNode(Node):
             f"{self.learner.updates} updates so far, max_updates={self.max_updates or 'none'}"
         )
 
+    def configure_gate(self) -> None:
+        """The deployment gate as ``deploy_gate``, ``gate_criterion`` and ``gate_tolerance`` say
+        (at start and on a live change); a gate kept on keeps its served model and refusals.
+        """
+        old = self.gate
+        self.gate = (DeploymentGate(self.gate_criterion, self.learner.config.gamma, self.gate_tolerance)
+                     if self.deploy_gate else None)
+        if old is not None and self.gate is not None:
+            self.gate.served, self.gate.refusals = old.served, old.refusals  # scored again on the next model
+
     def _make_learner(self, env_id: str, saved: Checkpoint | None, overrides: dict) -> Learner:
         if saved is None:
             try:
@@ -219,7 +257,8 @@ class TrainerNode(Node):
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected += 1
         self.reject_reasons[reason] = self.reject_reasons.get(reason, 0) + 1
-        self.get_logger().warning(f"transitions message rejected ({reason}): {detail}", throttle_duration_sec=5.0)
+        self.get_logger().warning(f"transitions message rejected ({reason}): {detail}",
+                                  throttle_duration_sec=self.warn_period)
 
     def on_transitions(self, raw: bytes) -> None:
         """Validate one message (N >= 1 rows) and add it to the dataset."""
