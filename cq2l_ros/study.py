@@ -1,0 +1,1049 @@
+"""``cq2l reproduce``: the learning study, from datasets to ``docs/results/``.
+
+The study is data (``default_plan``): per environment, its datasets (``datasets.dataset_specs``),
+and per learner a tuning grid of the same size for every learner (three configurations: α for
+the conservative learners, the encoding / input scaling for the ones without a penalty, the
+batch size for behaviour cloning), each configuration trained on ``SEEDS`` training seeds.
+
+Phases, in this order, for each part (one environment and dataset):
+
+1. **tune**: every run is ``cq2l train --select fqe`` (the real training path): its candidate
+   checkpoints, each scored offline on the protocol's held-out episodes of the data by FQE
+   (``selection``) and by the held-out TD error, and on validation episodes (the curve), which
+   only the oracle rule reads. A finished run (``run.json``) is skipped: re-running resumes.
+2. **choose**: per training seed, each rule picks a (configuration, checkpoint) among all of
+   that learner's candidates: ``fqe`` (the headline), ``td`` (cheaper), ``oracle`` (validation
+   episodes; reported beside the offline rules, as the oracle it is) and ``default`` (the grid's
+   first configuration, final checkpoint: no selection). The choices are written before any
+   test episode is played.
+3. **test**: every candidate is played on the protocol's test episodes of its training seed
+   (``TEST_EPISODES``), the only place the study reads them.
+
+``write_results`` then turns every finished part into ``runs.csv``, ``selections.csv``,
+``summary.csv`` (IQM and 95% stratified-bootstrap CIs by ``protocol.interval_estimates``,
+fraction of seeds solved, per rule), ``criterion.csv`` and ``correlation.csv`` (Spearman of each
+criterion against the test return), figures (matplotlib, optional) and a README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import io
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from cq2l_ros import protocol
+from cq2l_ros.fileio import write_atomic
+
+#: Training seeds of the full study, and test episodes per seed.
+SEEDS = tuple(range(10))
+TEST_EPISODES = 100
+#: Candidate checkpoints per run (the final one and evenly spaced earlier ones).
+CANDIDATES = 5
+#: Validation episodes per curve point (the oracle rule reads these).
+EVAL_EPISODES = 10
+EVAL_POINTS = 20
+
+#: Selection rules: the offline criteria, the oracle and no selection at all.
+RULES = ("fqe", "td", "oracle", "default")
+HEADLINE_RULE = "fqe"
+
+#: The paper's reported numbers (Cheng et al., AAAI 2023), shown beside ours.
+PAPER = {("CartPole-v0", "cq2l"): 184.0, ("CartPole-v0", "vqdqn"): 40.0}
+
+Config = tuple[tuple[str, str], ...]  # (cq2l train flag, value) pairs
+
+
+def config_label(config: Config) -> str:
+    """A short name of a configuration, e.g. ``alpha-1.0`` (``base`` for none)."""
+    return "_".join(f"{flag.lstrip('-')}-{value}" for flag, value in config) or "base"
+
+
+@dataclass(frozen=True)
+class LearnerPlan:
+    """One learner row of the study: how it trains and its tuning grid (first = its default)."""
+
+    name: str
+    configs: tuple[Config, ...]
+    kind: str = "cq2l"  # "cq2l": cq2l train --learner NAME; "d3rlpy": peers.d3rlpy_cql
+
+
+ALPHAS = ("0.25", "1.0", "4.0")
+_ALPHA_GRID = tuple((("--alpha", a),) for a in ALPHAS)
+_INPUT_GRID: tuple[Config, ...] = ((), (("--encoding", "arctan"),), (("--lambda-init", "data"),))
+
+#: Every learner and its grid: three configurations each (the same tuning budget).
+LEARNERS: tuple[LearnerPlan, ...] = (
+    LearnerPlan("cq2l", _ALPHA_GRID),
+    LearnerPlan("cq2l_d", _ALPHA_GRID),
+    LearnerPlan("cq2l_c", _INPUT_GRID),
+    LearnerPlan("vqdqn", _INPUT_GRID),
+    LearnerPlan("cql_mlp", _ALPHA_GRID),
+    LearnerPlan("cq2l_single", _ALPHA_GRID),
+    LearnerPlan("bc", tuple((("--batch-size", b),) for b in ("16", "64", "256"))),
+    LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy"),
+)
+
+
+@dataclass(frozen=True)
+class DatasetPlan:
+    """A dataset of the study: a bag already on disk (``bag``) or one ``datasets.ensure_dataset``
+    makes from ``spec``.
+    """
+
+    name: str
+    env_id: str
+    bag: str | None = None
+    spec: Any = None
+
+    def path(self, root: Path) -> Path:
+        """The bag, made first if needed."""
+        if self.bag is not None:
+            return Path(self.bag)
+        from cq2l_ros.datasets import ensure_dataset
+
+        return Path(ensure_dataset(self.spec, root))
+
+
+@dataclass(frozen=True)
+class EnvPlan:
+    """One environment: its training length, its config/*.yaml flags and its datasets."""
+
+    env_id: str
+    steps: int
+    datasets: tuple[DatasetPlan, ...]
+    base_flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """The whole study."""
+
+    envs: tuple[EnvPlan, ...]
+    learners: tuple[LearnerPlan, ...] = LEARNERS
+    seeds: tuple[int, ...] = SEEDS
+    eval_episodes: int = EVAL_EPISODES
+    eval_points: int = EVAL_POINTS
+    candidates: int = CANDIDATES
+    test_episodes: int = TEST_EPISODES
+
+    def parts(self) -> list[Part]:
+        """One part per environment and dataset."""
+        return [Part(env, data) for env in self.envs for data in env.datasets]
+
+
+def part_name(env_id: str, dataset: str) -> str:
+    """``cartpole/dqn-s1`` for CartPole-v0's dataset ``cartpole/dqn-s1`` (or ``dqn-s1``)."""
+    short = env_id.split("-")[0].lower()
+    tail = dataset.split("/", 1)[1] if dataset.startswith(short + "/") else dataset
+    return f"{short}/{tail.replace('/', '-')}"
+
+
+@dataclass(frozen=True)
+class Part:
+    """One environment and dataset: the unit the study runs, resumes and reports."""
+
+    env: EnvPlan
+    dataset: DatasetPlan
+
+    @property
+    def name(self) -> str:
+        """e.g. ``cartpole/dqn-s1``."""
+        return part_name(self.env.env_id, self.dataset.name)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run: a part, a learner, a configuration and a seed."""
+
+    part: str
+    env_id: str
+    dataset: str
+    bag: str
+    learner: str
+    kind: str
+    config: Config
+    seed: int
+    steps: int
+    base_flags: tuple[str, ...]
+    eval_every: int
+    eval_episodes: int
+    candidate_every: int
+    candidates: int
+
+    @property
+    def folder(self) -> str:
+        """Relative folder of the run under the study's work folder."""
+        return f"runs/{self.part}/{self.learner}/{config_label(self.config)}/seed-{self.seed}"
+
+
+# ---- the plan ---------------------------------------------------------------------------
+
+
+def _env_steps_and_flags(env_id: str) -> tuple[int, tuple[str, ...]]:
+    """Training length and learner flags of the environment's ``config/*.yaml``."""
+    from cq2l_ros.qpu_study import config_train_flags
+
+    flags = config_train_flags(env_id)
+    steps = 20_000
+    if "--steps" in flags:
+        i = flags.index("--steps")
+        steps = int(flags[i + 1])
+        flags = flags[:i] + flags[i + 2:]
+    return steps, tuple(flags)
+
+
+def _dataset_plans(env_id: str) -> tuple[DatasetPlan, ...]:
+    from cq2l_ros.datasets import dataset_specs
+
+    return tuple(DatasetPlan(spec.name, env_id, spec=spec) for spec in dataset_specs(env_id))
+
+
+def default_plan(envs: Sequence[str] = ("CartPole-v0", "Acrobot-v1", "MountainCar-v0")) -> StudyPlan:
+    """The full study: every dataset of every environment, every learner, ``SEEDS``."""
+    plans = []
+    for env_id in envs:
+        steps, flags = _env_steps_and_flags(env_id)
+        plans.append(EnvPlan(env_id, steps, _dataset_plans(env_id), flags))
+    return StudyPlan(tuple(plans))
+
+
+#: The smoke run: tiny in every direction.
+QUICK = {"env": "CartPole-v0", "learners": ("cq2l", "vqdqn"), "seeds": (0, 1), "steps": 300, "data_steps": 1500,
+         "eval_episodes": 3, "eval_points": 3, "candidates": 3, "test_episodes": 5, "configs": 2}
+
+
+def quick_plan(bag: str | None = None) -> StudyPlan:
+    """The ``--quick`` study: one environment, one small dataset (the random one, or ``bag``),
+    two learners with two configurations each, two seeds, a few hundred updates, few episodes.
+    """
+    env_id = QUICK["env"]
+    if bag is not None:
+        dataset = DatasetPlan("quick", env_id, bag=bag)
+    else:
+        from cq2l_ros.datasets import dataset_specs
+
+        specs = dataset_specs(env_id)
+        spec = next((s for s in specs if s.collector == "random"), specs[0])
+        spec = replace(spec, steps=QUICK["data_steps"], name=spec.name + "-quick")
+        dataset = DatasetPlan(spec.name, env_id, spec=spec)
+    learners = tuple(replace(lp, configs=lp.configs[: QUICK["configs"]]) for lp in LEARNERS
+                     if lp.name in QUICK["learners"])
+    return StudyPlan((EnvPlan(env_id, QUICK["steps"], (dataset,)),), learners, QUICK["seeds"],
+                     QUICK["eval_episodes"], QUICK["eval_points"], QUICK["candidates"], QUICK["test_episodes"])
+
+
+def unavailable_learners(plan: StudyPlan) -> dict[str, str]:
+    """Learners of ``plan`` that cannot run here, with the reason."""
+    from cq2l_ros.learners import PRESETS
+
+    missing = {}
+    for lp in plan.learners:
+        if lp.kind == "d3rlpy":
+            from cq2l_ros.peers.d3rlpy_cql import unavailable
+
+            reason = unavailable()
+            if reason:
+                missing[lp.name] = reason
+        elif lp.name not in PRESETS:
+            missing[lp.name] = f"cq2l train has no learner {lp.name!r} in this version"
+    return missing
+
+
+def part_runs(plan: StudyPlan, part: Part, bag: str, skip: Iterable[str] = ()) -> list[RunSpec]:
+    """Every run of ``part`` (learners in ``skip`` left out)."""
+    steps = part.env.steps
+    eval_every = max(1, steps // plan.eval_points)
+    candidate_every = max(eval_every, steps // plan.candidates // eval_every * eval_every)
+    skipped = set(skip)
+    return [
+        RunSpec(part.name, part.env.env_id, part.dataset.name, bag, lp.name, lp.kind, config, seed, steps,
+                part.env.base_flags, eval_every, plan.eval_episodes, candidate_every, plan.candidates)
+        for lp in plan.learners if lp.name not in skipped for config in lp.configs for seed in plan.seeds
+    ]
+
+
+# ---- evaluation -------------------------------------------------------------------------
+
+
+def evaluate_batched(q_values: Callable, env_id: str, split: str, run_seed: int, episodes: int) -> list[float]:
+    """Greedy returns of ``episodes`` episodes of ``split`` for ``run_seed``
+    (``protocol.episode_seeds``, as ``evaluation.evaluate_policy``), every live episode's
+    action from one batched call of ``q_values`` ``(B, D) -> (B, A)``.
+    """
+    import numpy as np
+
+    from cq2l_ros.evaluation import make_env
+
+    seeds = protocol.episode_seeds(split, run_seed, episodes)
+    envs = [make_env(env_id) for _ in seeds]
+    try:
+        obs = [np.asarray(env.reset(seed=s)[0], dtype=float) for env, s in zip(envs, seeds)]
+        returns = [0.0] * len(envs)
+        live = list(range(len(envs)))
+        while live:
+            actions = np.argmax(np.asarray(q_values(np.stack([obs[i] for i in live])), dtype=float), axis=1)
+            still = []
+            for i, action in zip(live, actions):
+                o, reward, terminated, truncated, _ = envs[i].step(int(action))
+                returns[i] += float(reward)
+                obs[i] = np.asarray(o, dtype=float)
+                if not (terminated or truncated):
+                    still.append(i)
+            live = still
+    finally:
+        for env in envs:
+            env.close()
+    return returns
+
+
+def candidate_q_values(path: str, n_actions: int) -> Callable:
+    """Q-values of a saved candidate: a checkpoint (``.json``) or a d3rlpy model (``.d3``)."""
+    if path.endswith(".d3"):
+        from cq2l_ros.peers.d3rlpy_cql import load_q_values
+
+        return load_q_values(path, n_actions)
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.selection import checkpoint_q_values
+
+    return checkpoint_q_values(Checkpoint.load(path))
+
+
+# ---- phase 1: tune ----------------------------------------------------------------------
+
+
+@lru_cache(maxsize=4)
+def _split_data(bag: str, env_id: str):
+    """``(train, held_out)`` of a bag, by the protocol's held-out episodes."""
+    from cq2l_ros.data.minari_io import read_datasets
+    from cq2l_ros.envs import env_spec
+
+    spec = env_spec(env_id)
+    data = read_datasets([bag], spec.obs_dim, spec.n_actions).transitions
+    return protocol.holdout_split(data)
+
+
+def _cq2l_json(argv: list[str]) -> dict[str, Any]:
+    """Run one ``cq2l`` subcommand in this process; its JSON answer."""
+    from cq2l_ros.cli import main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main([*argv, "--json", "--quiet"])
+    if code != 0:
+        raise RuntimeError(f"cq2l {' '.join(argv[:3])} ... failed (exit code {code})")
+    return json.loads(out.getvalue())
+
+
+def _read_curve(path: Path) -> dict[int, float]:
+    with path.open() as handle:
+        return {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(handle)}
+
+
+def _train_cq2l(run: RunSpec, out: Path) -> list[dict[str, Any]]:
+    flags = [part for pair in run.config for part in pair]
+    _cq2l_json(["train", run.bag, "--env", run.env_id, *run.base_flags, *flags, "--learner", run.learner,
+                "--seed", str(run.seed), "--steps", str(run.steps), "--eval-every", str(run.eval_every),
+                "--eval-episodes", str(run.eval_episodes), "--checkpoint-every", str(run.candidate_every),
+                "--candidates", str(run.candidates), "--select", "fqe", "--out", str(out)])
+    from cq2l_ros.cli import CANDIDATES_DIR, SELECTION_NAME
+
+    selection = json.loads((out / SELECTION_NAME).read_text())
+    curve = _read_curve(out / "curve.csv")
+    return [{"updates": int(c["updates"]), "path": str(out / CANDIDATES_DIR / f"checkpoint_{c['updates']}.json"),
+             "fqe": float(c["score"]), "validation_return": curve[int(c["updates"])]} for c in selection["candidates"]]
+
+
+def _train_d3rlpy(run: RunSpec, out: Path) -> list[dict[str, Any]]:
+    from cq2l_ros.envs import env_spec
+    from cq2l_ros.peers import d3rlpy_cql
+    from cq2l_ros.training import CurvePoint, write_curve_csv
+
+    n_actions = env_spec(run.env_id).n_actions
+    train, _ = _split_data(run.bag, run.env_id)
+    curve: list[CurvePoint] = []
+    started = time.perf_counter()
+
+    def on_epoch(updates: int, q_values: Callable) -> None:
+        import numpy as np
+
+        returns = evaluate_batched(q_values, run.env_id, protocol.VALIDATION, run.seed, run.eval_episodes)
+        nan = float("nan")
+        curve.append(CurvePoint(updates, float(np.mean(returns)), float(np.std(returns)), nan, nan, nan,
+                                time.perf_counter() - started))
+
+    steps = {run.steps - k * run.candidate_every for k in range(run.candidates)}
+    alpha = float(dict(run.config).get("alpha", 1.0))
+    saved = d3rlpy_cql.train(train, n_actions, run.seed, run.steps, alpha, out, run.eval_every,
+                             {s for s in steps if s > 0}, on_epoch)
+    write_curve_csv(out / "curve.csv", curve)
+    by_step = {p.step: p.mean_return for p in curve}
+    return [{"updates": u, "path": str(path), "validation_return": by_step[u]} for u, path in saved]
+
+
+def tune_run(run: RunSpec, workdir: Path) -> dict[str, Any]:
+    """Train one run and score its candidates offline; writes and returns ``run.json``
+    (skipped, and read back, when it exists). Reads validation episodes only.
+    """
+    from cq2l_ros.envs import env_spec
+    from cq2l_ros.selection import held_out_td, score
+
+    out = workdir / run.folder
+    done = out / "run.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    started = time.perf_counter()
+    candidates = _train_cq2l(run, out) if run.kind == "cq2l" else _train_d3rlpy(run, out)
+    _, held_out = _split_data(run.bag, run.env_id)
+    n_actions = env_spec(run.env_id).n_actions
+    gamma = 0.99
+    for cand in candidates:
+        q_values = candidate_q_values(cand["path"], n_actions)
+        td = held_out_td(q_values, held_out, gamma)
+        cand["td"], cand["conservative_gap"] = -td["td_loss"], td["conservative_gap"]
+        if "fqe" not in cand:
+            cand["fqe"] = score(q_values, held_out, "fqe", gamma)
+    record = {"part": run.part, "env_id": run.env_id, "dataset": run.dataset, "learner": run.learner,
+              "config": config_label(run.config), "seed": run.seed, "steps": run.steps, "folder": run.folder,
+              "candidates": candidates, "wall_seconds": round(time.perf_counter() - started, 2)}
+    write_atomic(done, json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def _tune_task(task: tuple[RunSpec, str]) -> dict[str, Any]:
+    run, workdir = task
+    return tune_run(run, Path(workdir))
+
+
+def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict]:
+    """Phase 1 for ``runs``, ``jobs`` at a time (in this process with 1); progress on ``log``."""
+    records: list[dict] = []
+    todo = [r for r in runs if not (workdir / r.folder / "run.json").exists()]
+    for r in runs:
+        if r not in todo:
+            records.append(json.loads((workdir / r.folder / "run.json").read_text()))
+    started = time.perf_counter()
+    log(f"  tune: {len(runs)} runs, {len(runs) - len(todo)} done before, {len(todo)} to run ({jobs} at a time)")
+
+    def finished(record: dict) -> None:
+        records.append(record)
+        done = len(records) - (len(runs) - len(todo))
+        elapsed = time.perf_counter() - started
+        eta = elapsed / done * (len(todo) - done)
+        log(f"  [{done}/{len(todo)}] {record['learner']} {record['config']} seed {record['seed']}: "
+            f"{record['wall_seconds']:.0f}s; elapsed {elapsed:.0f}s, eta {eta:.0f}s")
+
+    if jobs <= 1:
+        for run in todo:
+            finished(tune_run(run, workdir))
+    elif todo:
+        with ProcessPoolExecutor(jobs) as pool:
+            futures = [pool.submit(_tune_task, (run, str(workdir))) for run in todo]
+            for future in as_completed(futures):
+                finished(future.result())
+    return records
+
+
+# ---- phase 2: choose --------------------------------------------------------------------
+
+
+def choose(records: Sequence[dict], configs_in_order: dict[str, list[str]]) -> list[dict]:
+    """Per (learner, seed) and rule, the chosen candidate among every configuration's:
+    highest FQE, highest minus-TD, highest validation return (the oracle), or the first
+    configuration's final checkpoint (``default``). Ties go to the later checkpoint, then to
+    the earlier configuration. Reads nothing but the tuning records.
+    """
+    groups: dict[tuple[str, int], list[tuple[int, dict, dict]]] = defaultdict(list)
+    for record in records:
+        order = configs_in_order[record["learner"]].index(record["config"])
+        for cand in record["candidates"]:
+            groups[(record["learner"], record["seed"])].append((order, record, cand))
+    choices = []
+    for (learner, seed), items in sorted(groups.items()):
+        for rule in RULES:
+            if rule == "default":
+                first = [it for it in items if it[0] == 0]
+                best = max(first, key=lambda it: it[2]["updates"])
+            else:
+                key = {"fqe": "fqe", "td": "td", "oracle": "validation_return"}[rule]
+                best = max(items, key=lambda it: (_finite(it[2][key]), it[2]["updates"], -it[0]))
+            _, record, cand = best
+            choices.append({"learner": learner, "seed": seed, "rule": rule, "config": record["config"],
+                            "updates": cand["updates"], "path": cand["path"], "fqe": cand["fqe"], "td": cand["td"],
+                            "validation_return": cand["validation_return"]})
+    return choices
+
+
+def _finite(value: float) -> float:
+    return value if value is not None and math.isfinite(value) else -math.inf
+
+
+# ---- phase 3: test ----------------------------------------------------------------------
+
+
+def _test_task(task: tuple[str, str, int, int]) -> tuple[str, list[float]]:
+    path, env_id, seed, episodes = task
+    from cq2l_ros.envs import env_spec
+
+    q_values = candidate_q_values(path, env_spec(env_id).n_actions)
+    return path, evaluate_batched(q_values, env_id, protocol.TEST, seed, episodes)
+
+
+def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file: Path, jobs: int = 1,
+                 log: Callable[[str], None] = print) -> dict[str, float]:
+    """Phase 3: the mean test return of every candidate (on its training seed's test
+    episodes), cached in ``done_file``.
+    """
+    import numpy as np
+
+    cache: dict[str, float] = json.loads(done_file.read_text()) if done_file.exists() else {}
+    tasks = [(c["path"], env_id, r["seed"], episodes) for r in records for c in r["candidates"]
+             if c["path"] not in cache]
+    log(f"  test: {len(tasks)} candidates x {episodes} test episodes")
+    results: Iterable[tuple[str, list[float]]]
+    if jobs <= 1:
+        results = map(_test_task, tasks)
+    else:
+        pool = ProcessPoolExecutor(jobs)
+        results = pool.map(_test_task, tasks, chunksize=4)
+    try:
+        for i, (path, returns) in enumerate(results, 1):
+            cache[path] = float(np.mean(returns))
+            if i % 50 == 0 or i == len(tasks):
+                write_atomic(done_file, json.dumps(cache, indent=1) + "\n")
+    finally:
+        if jobs > 1:
+            pool.shutdown()
+    return cache
+
+
+# ---- a part, end to end -----------------------------------------------------------------
+
+
+def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Callable[[str], None] = print) -> dict:
+    """Tune, choose, test one part; writes ``parts/<part>/manifest.json`` and returns it."""
+    folder = workdir / "parts" / part.name
+    manifest_path = folder / "manifest.json"
+    started = time.perf_counter()
+    skip = unavailable_learners(plan)
+    for name, reason in skip.items():
+        log(f"  skipping learner {name}: {reason}")
+    bag = str(part.dataset.path(workdir / "datasets"))
+    runs = part_runs(plan, part, bag, skip)
+    records = tune(runs, workdir, jobs, log)
+    configs = {lp.name: [config_label(c) for c in lp.configs] for lp in plan.learners}
+    choices = choose(records, configs)
+    write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode
+    tested = test_returns(records, part.env.env_id, plan.test_episodes, folder / "test_returns.json", jobs, log)
+    manifest = {"part": part.name, "env_id": part.env.env_id, "dataset": part.dataset.name, "bag": bag,
+                "runs": len(runs), "learners": [lp.name for lp in plan.learners if lp.name not in skip],
+                "skipped_learners": skip, "seeds": list(plan.seeds), "steps": part.env.steps,
+                "test_episodes": plan.test_episodes, "records": sorted(r["folder"] for r in records),
+                "wall_seconds": round(time.perf_counter() - started, 1),
+                "run_wall_seconds": round(sum(r["wall_seconds"] for r in records), 1), "complete": True}
+    write_atomic(manifest_path, json.dumps(manifest, indent=1) + "\n")
+    log(f"  part {part.name} done: {len(runs)} runs, {len(tested)} candidates tested, "
+        f"{manifest['wall_seconds']:.0f}s")
+    return manifest
+
+
+# ---- results ----------------------------------------------------------------------------
+
+
+def load_part(workdir: Path, part: str) -> tuple[dict, list[dict], list[dict], dict[str, float]]:
+    """``(manifest, records, choices, test returns)`` of a finished part."""
+    folder = workdir / "parts" / part
+    manifest = json.loads((folder / "manifest.json").read_text())
+    records = [json.loads((workdir / f / "run.json").read_text()) for f in manifest["records"]]
+    choices = json.loads((folder / "choices.json").read_text())
+    tested = json.loads((folder / "test_returns.json").read_text())
+    return manifest, records, choices, tested
+
+
+def finished_parts(workdir: Path) -> list[str]:
+    """Names of the parts with a manifest, sorted."""
+    root = workdir / "parts"
+    return sorted(str(p.parent.relative_to(root)) for p in root.glob("**/manifest.json")) if root.exists() else []
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> Path:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: _fmt(row.get(k)) for k in columns})
+    return write_atomic(path, buffer.getvalue())
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.6g}"
+    return "" if value is None else value
+
+
+RUN_COLUMNS = ("env_id", "dataset", "learner", "config", "seed", "final_updates", "final_test_return",
+               *(f"{c}_{k}" for c in ("fqe", "td", "oracle") for k in ("updates", "score", "validation_return",
+                                                                         "test_return")))
+SELECTION_COLUMNS = ("env_id", "dataset", "learner", "seed", "rule", "config", "updates", "fqe", "td",
+                     "validation_return", "test_return")
+SUMMARY_COLUMNS = ("env_id", "dataset", "learner", "rule", "seeds", "iqm", "ci_low", "ci_high", "mean",
+                   "solved_fraction", "hindsight_iqm", "regret", "paper")
+CRITERION_COLUMNS = ("env_id", "dataset", "learner", "config", "seed", "updates", "fqe", "td", "conservative_gap",
+                     "validation_return", "test_return")
+CORRELATION_COLUMNS = ("env_id", "dataset", "learner", "criterion", "candidates", "spearman")
+
+
+def collect_rows(workdir: Path, parts: Sequence[str]) -> dict[str, list[dict]]:
+    """Every CSV's rows from the finished ``parts``."""
+    from cq2l_ros.selection import spearman
+
+    runs, selections, criterion, correlation = [], [], [], []
+    for part in parts:
+        manifest, records, choices, tested = load_part(workdir, part)
+        key = {"env_id": manifest["env_id"], "dataset": manifest["dataset"]}
+        for record in records:
+            cands = record["candidates"]
+            final = max(cands, key=lambda c: c["updates"])
+            row = {**key, "learner": record["learner"], "config": record["config"], "seed": record["seed"],
+                   "final_updates": final["updates"], "final_test_return": tested.get(final["path"])}
+            for crit, field_name in (("fqe", "fqe"), ("td", "td"), ("oracle", "validation_return")):
+                best = max(cands, key=lambda c: (_finite(c[field_name]), c["updates"]))
+                row.update({f"{crit}_updates": best["updates"], f"{crit}_score": best[field_name],
+                            f"{crit}_validation_return": best["validation_return"],
+                            f"{crit}_test_return": tested.get(best["path"])})
+            runs.append(row)
+            for c in cands:
+                criterion.append({**key, "learner": record["learner"], "config": record["config"],
+                                  "seed": record["seed"], **{k: c.get(k) for k in CRITERION_COLUMNS if k in c},
+                                  "test_return": tested.get(c["path"])})
+        for choice in choices:
+            selections.append({**key, **choice, "test_return": tested.get(choice["path"])})
+        part_rows = [r for r in criterion if r["env_id"] == key["env_id"] and r["dataset"] == key["dataset"]]
+        for learner in [None, *sorted({r["learner"] for r in part_rows})]:
+            rows = [r for r in part_rows if learner is None or r["learner"] == learner]
+            for crit in ("fqe", "td", "validation_return"):
+                pairs = [(r[crit], r["test_return"]) for r in rows
+                         if r.get(crit) is not None and math.isfinite(r[crit]) and r["test_return"] is not None]
+                rho = spearman([p[0] for p in pairs], [p[1] for p in pairs]) if len(pairs) >= 2 else float("nan")
+                correlation.append({**key, "learner": learner or "all", "criterion": crit,
+                                    "candidates": len(pairs), "spearman": rho})
+    return {"runs": runs, "selections": selections, "criterion": criterion, "correlation": correlation,
+            "summary": summarise(selections, criterion)}
+
+
+def summarise(selections: Sequence[dict], criterion: Sequence[dict]) -> list[dict]:
+    """Per environment, dataset, learner and rule: IQM of the seeds' test returns with its 95%
+    stratified-bootstrap CI, mean, fraction of seeds solved; beside it the IQM of the best
+    candidate of each seed in hindsight (by test return) and the regret of the rule.
+    """
+    import numpy as np
+
+    from cq2l_ros.protocol import fraction_solved, interval_estimates
+
+    hindsight: dict[tuple, dict[int, float]] = defaultdict(dict)
+    for r in criterion:
+        k = (r["env_id"], r["dataset"], r["learner"])
+        if r["test_return"] is not None:
+            hindsight[k][r["seed"]] = max(hindsight[k].get(r["seed"], -math.inf), r["test_return"])
+    groups: dict[tuple, list[float]] = defaultdict(list)
+    for s in selections:
+        if s["test_return"] is not None:
+            groups[(s["env_id"], s["dataset"], s["learner"], s["rule"])].append(s["test_return"])
+    rows = []
+    for (env_id, dataset, learner, rule), values in sorted(groups.items(), key=lambda kv: (
+            kv[0][0], kv[0][1], kv[0][2], RULES.index(kv[0][3]))):
+        scores = np.asarray(values, dtype=float)
+        est = interval_estimates(scores)
+        best = np.asarray(list(hindsight[(env_id, dataset, learner)].values()), dtype=float)
+        best_iqm = interval_estimates(best, reps=200)["iqm"] if best.size else float("nan")
+        rows.append({"env_id": env_id, "dataset": dataset, "learner": learner, "rule": rule, "seeds": len(values),
+                     **est, "mean": float(scores.mean()), "solved_fraction": fraction_solved(scores, env_id),
+                     "hindsight_iqm": best_iqm, "regret": best_iqm - est["iqm"],
+                     "paper": PAPER.get((env_id, learner)) if rule == HEADLINE_RULE else None})
+    return rows
+
+
+def write_results(workdir: Path, out: Path, parts: Sequence[str] | None = None, figures: bool = True,
+                  log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Write every CSV, the figures and the README under ``out`` from the finished parts."""
+    parts = list(parts) if parts is not None else finished_parts(workdir)
+    rows = collect_rows(workdir, parts)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_csv(out / "runs.csv", rows["runs"], RUN_COLUMNS)
+    _write_csv(out / "selections.csv", rows["selections"], SELECTION_COLUMNS)
+    _write_csv(out / "summary.csv", rows["summary"], SUMMARY_COLUMNS)
+    _write_csv(out / "criterion.csv", rows["criterion"], CRITERION_COLUMNS)
+    _write_csv(out / "correlation.csv", rows["correlation"], CORRELATION_COLUMNS)
+    manifests = [load_part(workdir, p)[0] for p in parts]
+    write_atomic(out / "parts.json", json.dumps(manifests, indent=1) + "\n")
+    made: list[str] = []
+    if figures:
+        try:
+            made = plot_results(workdir, out, rows)
+        except RuntimeError as err:
+            log(f"  figures skipped: {err}")
+    write_atomic(out / "README.md", results_readme(rows, manifests, made))
+    return {"parts": parts, "figures": made, "out": str(out)}
+
+
+# ---- figures ----------------------------------------------------------------------------
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:
+        raise RuntimeError("matplotlib is not installed: pip install -r requirements-study.txt") from err
+    return plt
+
+
+def _slug(text: str) -> str:
+    return text.replace("/", "-").replace(" ", "_")
+
+
+def plot_results(workdir: Path, out: Path, rows: dict[str, list[dict]]) -> list[str]:
+    """Learning curves, IQM with CIs, the ablation and criterion-vs-test scatters, as PNGs;
+    the file names (relative to ``out``).
+    """
+    import numpy as np
+
+    from cq2l_ros.protocol import interval_estimates
+
+    plt = _pyplot()
+    made = []
+    summary = rows["summary"]
+    datasets = sorted({(r["env_id"], r["dataset"]) for r in summary})
+    learners = sorted({r["learner"] for r in summary}, key=lambda n: [lp.name for lp in LEARNERS].index(n)
+                      if n in [lp.name for lp in LEARNERS] else 99)
+    colours = {name: plt.cm.tab10(i % 10) for i, name in enumerate(learners)}
+    # Learning curves of the runs the headline rule chose (validation episodes), per dataset.
+    chosen = {(s["env_id"], s["dataset"], s["learner"], s["seed"]): s["config"] for s in rows["selections"]
+              if s["rule"] == HEADLINE_RULE}
+    for env_id, dataset in datasets:
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        for learner in learners:
+            curves = []
+            for (e, d, lrn, seed), config in chosen.items():
+                if (e, d, lrn) != (env_id, dataset, learner):
+                    continue
+                run = next(r for r in rows["runs"] if (r["env_id"], r["dataset"], r["learner"], r["config"],
+                                                       r["seed"]) == (e, d, lrn, config, seed))
+                part = part_name(env_id, dataset)
+                path = workdir / "runs" / part / lrn / run["config"] / f"seed-{seed}" / "curve.csv"
+                if path.exists():
+                    curves.append(_read_curve(path))
+            if not curves:
+                continue
+            steps = sorted(set.intersection(*(set(c) for c in curves)))
+            values = np.array([[c[s] for s in steps] for c in curves])
+            est = [interval_estimates(values[:, j], reps=300) for j in range(len(steps))]
+            ax.plot(steps, [e["iqm"] for e in est], label=learner, color=colours[learner])
+            ax.fill_between(steps, [e["ci_low"] for e in est], [e["ci_high"] for e in est], alpha=0.2,
+                            color=colours[learner])
+        ax.set(xlabel="update", ylabel="validation return (IQM, 95% CI)", title=f"{env_id} — {dataset}")
+        ax.legend(fontsize=7)
+        name = f"curves_{_slug(part_name(env_id, dataset))}.png"
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        made.append(name)
+    # Final test returns: IQM with CIs per learner, headline rule and oracle, one panel per dataset.
+    fig, axes = plt.subplots(len(datasets), 1, figsize=(7, 1.2 + 0.35 * len(learners) * len(datasets)),
+                             squeeze=False)
+    for ax, (env_id, dataset) in zip(axes[:, 0], datasets):
+        for k, rule in enumerate((HEADLINE_RULE, "td", "oracle")):
+            for i, learner in enumerate(learners):
+                row = next((r for r in summary if (r["env_id"], r["dataset"], r["learner"], r["rule"]) ==
+                            (env_id, dataset, learner, rule)), None)
+                if row is None:
+                    continue
+                y = i + (k - 1) * 0.25
+                ax.errorbar(row["iqm"], y, xerr=[[row["iqm"] - row["ci_low"]], [row["ci_high"] - row["iqm"]]],
+                            fmt="os^"[k], color=colours[learner], alpha=1.0 if k == 0 else 0.5,
+                            label=rule if i == 0 else None)
+        ax.set_yticks(range(len(learners)), learners, fontsize=7)
+        ax.set_title(f"{env_id} — {dataset}: test return IQM, 95% CI", fontsize=9)
+        ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "iqm.png", dpi=100)
+    plt.close(fig)
+    made.append("iqm.png")
+    # Ablation: headline-rule IQM of each learner, a point per dataset.
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j, (env_id, dataset) in enumerate(datasets):
+        xs, ys = [], []
+        for i, learner in enumerate(learners):
+            row = next((r for r in summary if (r["env_id"], r["dataset"], r["learner"], r["rule"]) ==
+                        (env_id, dataset, learner, HEADLINE_RULE)), None)
+            if row is not None:
+                xs.append(i + (j - len(datasets) / 2) * 0.08)
+                ys.append(row["iqm"])
+        ax.plot(xs, ys, "o", label=f"{dataset}")
+    ax.set_xticks(range(len(learners)), learners, rotation=30, fontsize=8)
+    ax.set(ylabel=f"test return IQM ({HEADLINE_RULE}-selected)", title="ablation")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "ablation.png", dpi=100)
+    plt.close(fig)
+    made.append("ablation.png")
+    # Offline criterion vs test return, every candidate.
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    for ax, crit in zip(axes, ("fqe", "td")):
+        for learner in learners:
+            pts = [(r[crit], r["test_return"]) for r in rows["criterion"] if r["learner"] == learner
+                   and r.get(crit) is not None and math.isfinite(r[crit]) and r["test_return"] is not None]
+            if pts:
+                ax.scatter(*zip(*pts), s=8, alpha=0.6, color=colours[learner], label=learner)
+        rho = [r["spearman"] for r in rows["correlation"] if r["learner"] == "all" and r["criterion"] == crit]
+        ax.set(xlabel={"fqe": "FQE value (held-out episodes)", "td": "minus held-out TD error"}[crit],
+               ylabel="test return", title=f"{crit}: Spearman per dataset " +
+               ", ".join(f"{v:.2f}" for v in rho if math.isfinite(v)))
+        ax.title.set_fontsize(8)
+    axes[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "criterion_scatter.png", dpi=100)
+    plt.close(fig)
+    made.append("criterion_scatter.png")
+    return made
+
+
+# ---- the README ------------------------------------------------------------------------
+
+
+def _num(value: Any, digits: int = 1) -> str:
+    if value is None or value == "" or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{float(value):.{digits}f}"
+
+
+def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figures: Sequence[str]) -> str:
+    """``docs/results/README.md``: every table from the CSVs beside it, every figure named."""
+    lines = ["# Learning results", "",
+             "Generated by `cq2l reproduce` from the CSV files in this folder; do not edit by hand. "
+             "Every number below is a row of `summary.csv` (per environment, dataset, learner and selection "
+             "rule) or `correlation.csv`; the runs behind them are in `runs.csv`, `selections.csv` and "
+             "`criterion.csv`.", "",
+             f"Protocol: test returns are the mean over {manifests[0]['test_episodes'] if manifests else '?'} test "
+             "episodes per training seed (`protocol.TEST`), played only after every choice was made; IQM and 95% "
+             "stratified-bootstrap CIs over training seeds (rliable). Rules: **fqe** (headline: configuration and "
+             "checkpoint chosen by fitted Q evaluation on held-out episodes of the data), **td** (held-out TD "
+             "error), **oracle** (validation episodes: not available offline, shown as a bound), **default** (the "
+             "first configuration's final checkpoint). *hindsight*: IQM of each seed's best candidate by test "
+             "return.", ""]
+    lines += ["| part | runs | learners | seeds | updates | wall s | skipped |", "|---|---|---|---|---|---|---|"]
+    for m in manifests:
+        skipped = "; ".join(f"{k}: {v}" for k, v in m["skipped_learners"].items()) or ""
+        lines.append(f"| {m['part']} | {m['runs']} | {len(m['learners'])} | {len(m['seeds'])} | {m['steps']} | "
+                     f"{m['wall_seconds']:.0f} | {skipped} |")
+    lines.append("")
+    summary = rows["summary"]
+    for env_id, dataset in sorted({(r["env_id"], r["dataset"]) for r in summary}):
+        lines += [f"## {env_id} — {dataset}", "",
+                  "| learner | fqe IQM [95% CI] | solved | td IQM | oracle IQM | default IQM | hindsight | paper |",
+                  "|---|---|---|---|---|---|---|---|"]
+        by = {(r["learner"], r["rule"]): r for r in summary if (r["env_id"], r["dataset"]) == (env_id, dataset)}
+        for learner in sorted({k[0] for k in by}, key=lambda n: [lp.name for lp in LEARNERS].index(n)
+                              if n in [lp.name for lp in LEARNERS] else 99):
+            head = by.get((learner, HEADLINE_RULE), {})
+            cells = [f"{_num(head.get('iqm'))} [{_num(head.get('ci_low'))}, {_num(head.get('ci_high'))}]",
+                     _num(head.get("solved_fraction"), 2)]
+            cells += [_num(by.get((learner, rule), {}).get("iqm")) for rule in ("td", "oracle", "default")]
+            cells += [_num(head.get("hindsight_iqm")), _num(head.get("paper"))]
+            lines.append(f"| {learner} | " + " | ".join(cells) + " |")
+        corr = [r for r in rows["correlation"] if (r["env_id"], r["dataset"]) == (env_id, dataset)
+                and r["learner"] == "all"]
+        if corr:
+            lines += ["", "Spearman rank correlation with the test return over every candidate (all learners): "
+                      + ", ".join(f"{r['criterion']} {_num(r['spearman'], 2)} (n={r['candidates']})" for r in corr)]
+        curve = f"curves_{_slug(part_name(env_id, dataset))}.png"
+        if curve in figures:
+            lines += ["", f"![learning curves, {env_id} {dataset}]({curve})"]
+        lines.append("")
+    for name, caption in (("iqm.png", "test return IQM with 95% CIs (summary.csv, rules fqe/td/oracle)"),
+                          ("ablation.png", "ablation: fqe-selected IQM per learner and dataset (summary.csv)"),
+                          ("criterion_scatter.png", "offline criterion vs test return per candidate (criterion.csv)")):
+        if name in figures:
+            lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
+    if not figures:
+        lines += ["(No figures: matplotlib is not installed.)", ""]
+    lines += ["The paper (Cheng et al., AAAI 2023) reports CartPole-v0 CQ2L ≈ 184 and offline VQ-DQN ≈ 40 "
+              "(mean of 10 episodes, 5 seeds, its own dataset); they are in the `paper` column beside ours.", ""]
+    return "\n".join(lines)
+
+
+# ---- estimate ---------------------------------------------------------------------------
+
+
+def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: int = 300,
+             log: Callable[[str], None] = print) -> list[dict]:
+    """Measure each learner's cost per update, per validation evaluation and per test
+    evaluation on each environment's first dataset (a short real run), and extrapolate each
+    part's wall time at ``jobs`` runs at a time. Returns one row per part.
+    """
+    import tempfile
+
+    rows = []
+    skip = unavailable_learners(plan)
+    per_env: dict[str, dict[str, float]] = {}
+    for env in plan.envs:
+        part = Part(env, env.datasets[0])
+        bag = str(part.dataset.path(workdir / "datasets"))
+        costs: dict[str, float] = {}
+        for lp in plan.learners:
+            if lp.name in skip:
+                continue
+            probe_plan = replace(plan, seeds=(0,), eval_points=2, candidates=2, test_episodes=10)
+            probe_env = replace(env, steps=probe_steps)
+            run = next(r for r in part_runs(probe_plan, Part(probe_env, part.dataset), bag)
+                       if r.learner == lp.name and r.config == lp.configs[0])
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                record = tune_run(run, Path(tmp))
+                tune_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                path = record["candidates"][-1]["path"]
+                _test_task((path, env.env_id, 0, 10))
+                test_s = (time.perf_counter() - t0) / 10  # per episode (an untrained policy: short episodes)
+            # Probe: probe_steps updates, 2 validation evaluations, 2 candidates scored. Scale the
+            # update share to the real length; evaluations scale with episode length, which a
+            # trained policy makes longer, so the probe's figure is a lower bound there.
+            costs[lp.name] = tune_s * env.steps / probe_steps
+            costs[lp.name + ":test"] = test_s
+            log(f"  probe {env.env_id} {lp.name}: {tune_s:.1f}s for {probe_steps} updates -> "
+                f"~{costs[lp.name]:.0f}s per {env.steps}-update run")
+        per_env[env.env_id] = costs
+    for part in plan.parts():
+        costs = per_env[part.env.env_id]
+        learners = [lp for lp in plan.learners if lp.name not in skip]
+        runs = sum(len(lp.configs) * len(plan.seeds) for lp in learners)
+        run_s = sum(costs[lp.name] * len(lp.configs) * len(plan.seeds) for lp in learners)
+        test_s = sum(costs[lp.name + ":test"] * len(lp.configs) * len(plan.seeds) * plan.candidates
+                     * plan.test_episodes for lp in learners)
+        wall = (run_s + test_s) / max(1, min(jobs, 2))
+        rows.append({"part": part.name, "runs": runs, "run_cpu_s": round(run_s), "test_cpu_s": round(test_s),
+                     "wall_s": round(wall), "jobs": jobs})
+    return rows
+
+
+# ---- the command ------------------------------------------------------------------------
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``cq2l reproduce`` to the ``cq2l`` subparsers ``sub``."""
+    p = sub.add_parser(
+        "reproduce", help="run the learning study (or a part of it) and write docs/results/",
+        description="The study of docs/results/: every learner with the same tuning budget on every dataset, "
+        "checkpoints and configurations chosen offline (FQE headline, held-out TD, validation-episode oracle "
+        "beside), test episodes played only after every choice. Runs in parts (one environment and dataset "
+        "each), resumable: a finished run or part is not run again.")
+    p.add_argument("--part", action="append", default=[], metavar="NAME",
+                   help="run only this part (e.g. cartpole/dqn-s1) or every part of an environment (cartpole); "
+                   "repeatable (default: every part, one after another)")
+    p.add_argument("--list", action="store_true", help="list the parts and their run counts, then exit")
+    p.add_argument("--estimate", action="store_true", help="measure a short run of each learner and print the "
+                   "estimated wall time of each part, then exit")
+    p.add_argument("--quick", action="store_true", help="smoke run: one small CartPole dataset, two learners, two "
+                   "configurations, two seeds, 300 updates, few episodes (writes under runs/reproduce_quick)")
+    p.add_argument("--bag", help="with --quick: use this bag instead of collecting one")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process and one BLAS thread each "
+                   "(default 1; use the number of cores)")
+    p.add_argument("--workdir", help="datasets, runs and part manifests (default runs/reproduce; --quick: "
+                   "runs/reproduce_quick)")
+    p.add_argument("--out", help="CSV, figures and README (default docs/results; --quick: WORKDIR/results)")
+    p.add_argument("--no-figures", action="store_true", help="write the CSVs and README only")
+    p.add_argument("--report-only", action="store_true", help="only rewrite the results from the finished parts")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_reproduce)
+    return p
+
+
+def select_parts(plan: StudyPlan, names: Sequence[str]) -> list[Part]:
+    """The parts named (a part's name, or an environment's short name for all of its parts)."""
+    parts = plan.parts()
+    if not names:
+        return parts
+    chosen = [p for p in parts if any(p.name == n or p.name.split("/")[0] == n for n in names)]
+    unknown = [n for n in names if not any(p.name == n or p.name.split("/")[0] == n for p in parts)]
+    if unknown:
+        raise ValueError(f"unknown part {unknown[0]!r}; parts: {', '.join(p.name for p in parts)}")
+    return chosen
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """``cq2l reproduce``: run the study's parts and write the results."""
+    from cq2l_ros.threads import limit_threads
+
+    limit_threads()
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    if args.jobs < 1:
+        return _bad("--jobs must be >= 1")
+    if args.bag and not args.quick:
+        return _bad("--bag goes with --quick (the full study's datasets come from cq2l_ros.datasets)")
+    workdir = Path(args.workdir or ("runs/reproduce_quick" if args.quick else "runs/reproduce"))
+    out = Path(args.out or (workdir / "results" if args.quick else "docs/results"))
+    try:
+        plan = quick_plan(args.bag) if args.quick else default_plan()
+        parts = select_parts(plan, args.part)
+    except (ImportError, ValueError) as err:
+        return _bad(str(err))
+    if args.list:
+        for part in parts:
+            n = len(part_runs(plan, part, "", unavailable_learners(plan)))
+            print(f"{part.name}: {n} runs of {part.env.steps} updates")
+        return 0
+    if args.estimate:
+        rows = estimate(plan, workdir, args.jobs, log=log)
+        total = sum(r["wall_s"] for r in rows)
+        for r in rows:
+            print(f"{r['part']}: {r['runs']} runs, ~{r['wall_s'] / 3600:.2f} h at --jobs {r['jobs']} "
+                  f"(training {r['run_cpu_s'] / 3600:.2f} core-h, test {r['test_cpu_s'] / 3600:.2f} core-h)")
+        print(f"total: {sum(r['runs'] for r in rows)} runs, ~{total / 3600:.1f} h")
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        return 0
+    started = time.perf_counter()
+    if not args.report_only:
+        for i, part in enumerate(parts, 1):
+            log(f"part {i}/{len(parts)}: {part.name}")
+            run_part(plan, part, workdir, args.jobs, log)
+    names = [p.name for p in parts] if args.quick else finished_parts(workdir)
+    result = write_results(workdir, out, names, not args.no_figures, log)
+    result["wall_seconds"] = round(time.perf_counter() - started, 1)
+    text = (f"reproduce: {len(result['parts'])} part(s) in {out} ({len(result['figures'])} figures), "
+            f"{result['wall_seconds']:.0f}s")
+    print(json.dumps(result, indent=2) if args.json else text)
+    return 0
+
+
+def _bad(message: str) -> int:
+    print(f"cq2l reproduce: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m cq2l_ros.study``: ``cq2l reproduce`` until ``cli.py`` names it."""
+    parser = argparse.ArgumentParser(prog="cq2l")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["reproduce", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
