@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -61,12 +61,12 @@ def reliable_qos(depth: int = 1000):
     )
 
 
-class BagWriter:
-    """Streams transition messages into a new rosbag2 bag (a context manager).
+class StagedBagWriter:
+    """A new rosbag2 bag (v9), written under a temporary name and renamed into place on a clean
+    close, so an interrupted write never leaves a bag that looks complete (a context manager).
 
-    The bag is written under a temporary name and renamed into place on a clean close, so
-    an interrupted write never leaves a bag that looks complete.
-
+    ``metadata`` goes into ``custom_data`` under :data:`METADATA_KEY`. Connections are added
+    with the Jazzy typestore, so each carries its message definition and RIHS01 type hash.
     A message without an explicit time is stamped with ``clock()`` (nanoseconds; wall-clock
     ``time.time_ns`` unless a test passes a deterministic one), and every stamp is made strictly
     later than the one before, so the bag's times are monotone whatever the clock does.
@@ -77,7 +77,6 @@ class BagWriter:
         path: str | os.PathLike,
         storage: str = "mcap",
         metadata: dict[str, Any] | None = None,
-        qos: Any = None,
         clock: Callable[[], int] = time.time_ns,
     ) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
@@ -99,20 +98,65 @@ class BagWriter:
         self._writer = Writer(self._tmp, version=9, storage_plugin=plugin)
         self._writer.set_custom_data(METADATA_KEY, json.dumps(metadata or {}, sort_keys=True))
         self._writer.open()
-        typestore = get_typestore(Stores.ROS2_JAZZY)
-        self._conn = self._writer.add_connection(
-            TOPIC, MSGTYPE, typestore=typestore, offered_qos_profiles=[qos or reliable_qos()]
-        )
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._clock = clock
         self._time_ns = -1
         self.messages = 0
-        self.rows = 0
+
+    def add_connection(self, topic: str, msgtype: str, qos: Any = None) -> Any:
+        """A rosbags connection for ``topic`` of ``msgtype`` (QoS default: reliable, depth 1000)."""
+        return self._writer.add_connection(
+            topic, msgtype, typestore=self.typestore, offered_qos_profiles=[qos or reliable_qos()]
+        )
 
     def _stamp(self, timestamp_ns: int | None) -> int:
         """``timestamp_ns`` (or the clock's time), moved past the previous message's stamp."""
         wanted = int(timestamp_ns) if timestamp_ns is not None else int(self._clock())
         self._time_ns = max(wanted, self._time_ns + 1)
         return self._time_ns
+
+    def close(self) -> Path:
+        """Finish the bag and move it into place."""
+        self._writer.close()
+        os.replace(self._tmp, self.path)
+        self._staging.rmdir()
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial bag."""
+        try:
+            self._writer.close()
+        except Exception:  # noqa: BLE001 - the bag is being thrown away
+            pass
+        shutil.rmtree(self._staging, ignore_errors=True)
+
+    def __enter__(self: _Writer) -> _Writer:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+_Writer = TypeVar("_Writer", bound=StagedBagWriter)
+
+
+class BagWriter(StagedBagWriter):
+    """Streams transition messages into a new bag (see :class:`StagedBagWriter`)."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        storage: str = "mcap",
+        metadata: dict[str, Any] | None = None,
+        qos: Any = None,
+        clock: Callable[[], int] = time.time_ns,
+    ) -> None:
+        super().__init__(path, storage, metadata, clock)
+        self._conn = self.add_connection(TOPIC, MSGTYPE, qos)
+        self.rows = 0
 
     def write_rows(self, rows: np.ndarray, timestamp_ns: int | None = None) -> None:
         """One message holding ``rows`` (N >= 1), stamped ``timestamp_ns`` (default: now)."""
@@ -145,30 +189,6 @@ class BagWriter:
         for start in range(0, rows.shape[0], rows_per_message):
             stop = min(start + rows_per_message, rows.shape[0])
             self.write_rows(rows[start:stop], None if timestamps_ns is None else int(timestamps_ns[stop - 1]))
-
-    def close(self) -> Path:
-        """Finish the bag and move it into place."""
-        self._writer.close()
-        os.replace(self._tmp, self.path)
-        self._staging.rmdir()
-        return self.path
-
-    def abort(self) -> None:
-        """Drop the partial bag."""
-        try:
-            self._writer.close()
-        except Exception:  # noqa: BLE001 - the bag is being thrown away
-            pass
-        shutil.rmtree(self._staging, ignore_errors=True)
-
-    def __enter__(self) -> BagWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 def write_bag(

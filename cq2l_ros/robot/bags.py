@@ -13,15 +13,14 @@ Topic names: an absolute name (``/robot/joint_states``) must match exactly; a re
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-from collections.abc import Iterator, Mapping
+import time
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from cq2l_ros.data.bags import METADATA_KEY, STORAGES, BagError, _open_storage, parse_bag_metadata, reliable_qos
+from cq2l_ros.data.bags import BagError, StagedBagWriter, _open_storage, parse_bag_metadata, reliable_qos
 from cq2l_ros.robot.mapping import jazzy_typestore
 
 
@@ -127,79 +126,35 @@ def read_messages(
         reader.close()
 
 
-class TypedBagWriter:
-    """Writes typed messages on any topics into a new rosbag2 bag (a context manager).
+class TypedBagWriter(StagedBagWriter):
+    """Writes typed (rosbags) messages on any topics into a new bag (a context manager).
 
-    Like :class:`cq2l_ros.data.bags.BagWriter`, the bag is staged under a hidden name and moved
-    into place on a clean close. Stamps must not go backwards per bag; each is moved past the
-    previous one if needed (rosbag2 readers expect a monotone log).
+    Staging, ``custom_data`` metadata, monotone stamps and the type hash of each connection are
+    :class:`cq2l_ros.data.bags.StagedBagWriter`'s; this adds topics by name and serialises
+    messages with the Jazzy typestore.
     """
 
     def __init__(self, path: str | os.PathLike, storage: str = "mcap", metadata: dict[str, Any] | None = None,
-                 typestore: Any = None) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        if storage not in STORAGES:
-            raise BagError(f"{path}: storage must be one of {STORAGES}, got {storage!r}")
-        self.path = Path(path)
-        if self.path.exists():
-            raise BagError(f"{self.path}: exists already, not overwriting")
-        self.typestore = typestore or jazzy_typestore()
-        self._staging = self.path.with_name(f".{self.path.name}.partial")
-        if self._staging.exists():
-            shutil.rmtree(self._staging)
-        self._staging.mkdir(parents=True)
-        self._tmp = self._staging / self.path.name
-        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        self._writer = Writer(self._tmp, version=9, storage_plugin=plugin)
-        self._writer.set_custom_data(METADATA_KEY, json.dumps(metadata or {}, sort_keys=True))
-        self._writer.open()
+                 clock: Callable[[], int] = time.time_ns) -> None:
+        super().__init__(path, storage, metadata, clock)
         self._conns: dict[str, Any] = {}
-        self._time_ns = -1
-        self.messages = 0
 
     def add_topic(self, topic: str, type_name: str, qos: Any = None) -> None:
-        """Declare ``topic`` (absolute or relative; stored absolute) of ``type_name``."""
+        """Declare ``topic`` (absolute or relative; stored absolute) of ``type_name`` (QoS default: reliable, depth 10)."""
         name = topic if topic.startswith("/") else f"/{topic}"
         if name in self._conns:
             raise BagError(f"{self.path}: topic {name} added twice")
         if type_name not in self.typestore.fielddefs:
             raise BagError(f"{self.path}: {type_name} is not in the ROS 2 Jazzy message set")
-        self._conns[name] = self._writer.add_connection(
-            name, type_name, typestore=self.typestore, offered_qos_profiles=[qos or reliable_qos(10)]
-        )
+        self._conns[name] = self.add_connection(name, type_name, qos or reliable_qos(10))
 
-    def write(self, topic: str, stamp_ns: int, msg: Any) -> int:
-        """Serialise ``msg`` onto ``topic`` (added first) at ``stamp_ns``; returns the stamp used."""
+    def write(self, topic: str, stamp_ns: int | None, msg: Any) -> int:
+        """Serialise ``msg`` onto ``topic`` (added first) at ``stamp_ns`` (None: the clock); returns the stamp used."""
         name = topic if topic.startswith("/") else f"/{topic}"
         conn = self._conns.get(name)
         if conn is None:
             raise BagError(f"{self.path}: topic {name} was not added")
-        self._time_ns = max(int(stamp_ns), self._time_ns + 1)
-        self._writer.write(conn, self._time_ns, self.typestore.serialize_cdr(msg, conn.msgtype))
+        stamp = self._stamp(stamp_ns)
+        self._writer.write(conn, stamp, self.typestore.serialize_cdr(msg, conn.msgtype))
         self.messages += 1
-        return self._time_ns
-
-    def close(self) -> Path:
-        """Finish the bag and move it into place."""
-        self._writer.close()
-        os.replace(self._tmp, self.path)
-        self._staging.rmdir()
-        return self.path
-
-    def abort(self) -> None:
-        """Drop the partial bag."""
-        try:
-            self._writer.close()
-        except Exception:  # noqa: BLE001 - the bag is being thrown away
-            pass
-        shutil.rmtree(self._staging, ignore_errors=True)
-
-    def __enter__(self) -> TypedBagWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
+        return stamp
