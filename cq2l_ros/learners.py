@@ -336,9 +336,15 @@ class Learner:
 
     def update(self, batch: Transitions) -> UpdateStats:
         """One gradient step on ``batch``."""
+        return self._step(*self.gradients(batch))
+
+    def gradients(self, batch: Transitions) -> tuple[str, dict[str, np.ndarray], UpdateStats]:
+        """What ``update`` applies: the name of the network it updates, the gradients of its
+        loss on ``batch`` and the update's statistics (nothing changes here).
+        """
         cfg = self.config
         if cfg.objective == BEHAVIOR_CLONING:
-            return self._step(*self._cloning_gradients(batch))
+            return self._cloning_gradients(batch)
         if cfg.double_q:
             x_name, y_name = ("A", "B") if self.updates % 2 == 0 else ("B", "A")
             x, y = self.networks[x_name], self.networks[y_name]
@@ -348,7 +354,7 @@ class Learner:
                 td_loss, gap, mean_q, dq = kernels.double_q_loss(q_s, q_next_x, q_next_y, batch.actions, batch.rewards,
                                                                  batch.terminated, cfg.gamma, cfg.alpha,
                                                                  cfg.huber_delta)
-                return self._step(x_name, gradients(dq), UpdateStats(td_loss, gap, mean_q))
+                return x_name, gradients(dq), UpdateStats(td_loss, gap, mean_q)
             targets = double_q_target(q_next_x, q_next_y, batch.rewards, batch.terminated, cfg.gamma)
         else:
             x_name = "online"
@@ -358,7 +364,7 @@ class Learner:
             next_value = self.networks["target"].forward(batch.next_obs)[0].max(axis=1)
             targets = batch.rewards + cfg.gamma * (1.0 - batch.terminated) * next_value
         td_loss, gap, dq = cq2l_loss_and_grad(q_s, batch.actions, targets, cfg.alpha, cfg.huber_delta)
-        return self._step(x_name, gradients(dq), UpdateStats(td_loss, gap, float(np.mean(q_s))))
+        return x_name, gradients(dq), UpdateStats(td_loss, gap, float(np.mean(q_s)))
 
     def _cloning_gradients(self, batch: Transitions) -> tuple[str, dict[str, np.ndarray], UpdateStats]:
         """Behaviour cloning's step on ``batch``: cross-entropy of the logged actions. Its stats

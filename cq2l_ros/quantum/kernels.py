@@ -263,14 +263,17 @@ def _add_environment(psi_r, psi_i, lam_r, lam_i, n, q, env):
 
 
 @nb.njit(**_JIT)
-def backward(var_angles, gates, states, cz, signs, d_expectations):
-    """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows
-    (``d_expectations`` is ``(Rb, A)``; all of them of network 0) from what ``forward``
-    returned: ``(d_var (L+1, n, 3), d_enc (Rb, L, n))``.
+def stacked_backward(var_stack, member_net, gates, states, cz, signs, d_expectations):
+    """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows of a
+    ``forward`` pass, where those rows belong to ``M = len(member_net)`` networks in equal
+    consecutive blocks (member ``m``: rows ``m Rb/M ..``, angles ``var_stack[member_net[m]]``):
+    ``(d_var (M, L+1, n, 3), d_enc (Rb, L, n))``. Each member's sums run over its own rows in
+    order, so one member alone gives exactly what ``backward`` gives.
     """
     gr, gi, cos_half, sin_half = gates
     sr, si, hist_r, hist_i = states
-    rows = d_expectations.shape[0]
+    rows, members = d_expectations.shape[0], member_net.shape[0]
+    per_member = rows // members
     stages, n, dim, count = gr.shape[0], gr.shape[1], sr.shape[0], signs.shape[1]
     # The gate arrays hold more rows than are differentiated: loops run over the state's rows.
     lam_r, lam_i = np.empty((dim, rows)), np.empty((dim, rows))
@@ -281,10 +284,10 @@ def backward(var_angles, gates, states, cz, signs, d_expectations):
             for a in range(count):
                 w += signs[j, a] * d_expectations[r, a]
             lam_r[j, r], lam_i[j, r] = w * sr[j, r], w * si[j, r]
-    d_var = np.zeros((stages, n, 3))
+    d_var = np.zeros((members, stages, n, 3))
     d_enc = np.empty((rows, stages - 1, n))
     env = np.empty((8, rows))
-    env_u = np.empty((2, 2), dtype=np.complex128)
+    env_u = np.empty((members, 2, 2), dtype=np.complex128)
     for s in range(stages - 1, -1, -1):
         if s < stages - 1:
             _diagonal(lam_r, lam_i, cz)
@@ -302,13 +305,14 @@ def backward(var_angles, gates, states, cz, signs, d_expectations):
             _apply_gate(lam_r, lam_i, gr[s, q], gi[s, q], n, q, True)
             env_u.fill(0.0)
             for r in range(rows):
+                m = r // per_member
                 e00, e01 = complex(env[0, r], env[1, r]), complex(env[2, r], env[3, r])
                 e10, e11 = complex(env[4, r], env[5, r]), complex(env[6, r], env[7, r])
                 if s == 0:
-                    env_u[0, 0] += e00
-                    env_u[0, 1] += e01
-                    env_u[1, 0] += e10
-                    env_u[1, 1] += e11
+                    env_u[m, 0, 0] += e00
+                    env_u[m, 0, 1] += e01
+                    env_u[m, 1, 0] += e10
+                    env_u[m, 1, 1] += e11
                     continue
                 m00 = complex(gr[s, q, 0, 0, r], gi[s, q, 0, 0, r])
                 m01 = complex(gr[s, q, 0, 1, r], gi[s, q, 0, 1, r])
@@ -318,12 +322,52 @@ def backward(var_angles, gates, states, cz, signs, d_expectations):
                 d_enc[r, s - 1, q] = (m01 * e00 + m00 * e01 + m11 * e10 + m10 * e11).imag
                 # Environment of U: E RX^T (RX is symmetric).
                 c, mis = cos_half[r, s - 1, q], complex(0.0, -sin_half[r, s - 1, q])
-                env_u[0, 0] += e00 * c + e01 * mis
-                env_u[0, 1] += e00 * mis + e01 * c
-                env_u[1, 0] += e10 * c + e11 * mis
-                env_u[1, 1] += e10 * mis + e11 * c
-            _angle_gradients(var_angles[s, q], env_u, d_var[s, q])
+                env_u[m, 0, 0] += e00 * c + e01 * mis
+                env_u[m, 0, 1] += e00 * mis + e01 * c
+                env_u[m, 1, 0] += e10 * c + e11 * mis
+                env_u[m, 1, 1] += e10 * mis + e11 * c
+            for m in range(members):
+                _angle_gradients(var_stack[member_net[m], s, q], env_u[m], d_var[m, s, q])
     return d_var, d_enc
+
+
+@nb.njit(**_JIT)
+def backward(var_angles, gates, states, cz, signs, d_expectations):
+    """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows
+    (``d_expectations`` is ``(Rb, A)``; all of them of network 0) from what ``forward``
+    returned: ``(d_var (L+1, n, 3), d_enc (Rb, L, n))``.
+    """
+    stack = np.empty((1,) + var_angles.shape)
+    stack[0] = var_angles
+    d_var, d_enc = stacked_backward(stack, np.zeros(1, dtype=np.int64), gates, states, cz, signs, d_expectations)
+    return d_var[0], d_enc
+
+
+@nb.njit(**_JIT)
+def stacked_input_gradients(d_enc, lam_stack, member_net, obs, arctan):
+    """Chain rule from encoding angles to ``lam`` and to the inputs for rows in equal
+    consecutive blocks of the members ``m`` (scalings ``lam_stack[member_net[m]]``):
+    ``(d_lam (M, L, n) summed per member, d_obs (Rb, n))``; ``d_enc`` is rescaled in place by
+    arctan' for the arctan encoding.
+    """
+    rows, layers, n = d_enc.shape
+    members = member_net.shape[0]
+    per_member = rows // members
+    d_lam = np.zeros((members, layers, n))
+    d_obs = np.zeros((rows, n))
+    for r in range(rows):
+        m = r // per_member
+        k = member_net[m]
+        for layer in range(layers):
+            for q in range(n):
+                g = d_enc[r, layer, q]
+                if arctan:
+                    t = lam_stack[k, layer, q] * obs[r, q]
+                    g = g / (1.0 + t * t)
+                    d_enc[r, layer, q] = g
+                d_lam[m, layer, q] += g * obs[r, q]
+                d_obs[r, q] += g * lam_stack[k, layer, q]
+    return d_lam, d_obs
 
 
 @nb.njit(**_JIT)
@@ -331,20 +375,10 @@ def input_gradients(d_enc, lam, obs, arctan):
     """Chain rule from encoding angles to ``lam`` (summed) and to the inputs: ``(d_lam (L, n),
     d_obs (Rb, n))``; ``d_enc`` is rescaled in place by arctan' for the arctan encoding.
     """
-    rows, layers, n = d_enc.shape
-    d_lam = np.zeros((layers, n))
-    d_obs = np.zeros((rows, n))
-    for r in range(rows):
-        for layer in range(layers):
-            for q in range(n):
-                g = d_enc[r, layer, q]
-                if arctan:
-                    t = lam[layer, q] * obs[r, q]
-                    g = g / (1.0 + t * t)
-                    d_enc[r, layer, q] = g
-                d_lam[layer, q] += g * obs[r, q]
-                d_obs[r, q] += g * lam[layer, q]
-    return d_lam, d_obs
+    stack = np.empty((1,) + lam.shape)
+    stack[0] = lam
+    d_lam, d_obs = stacked_input_gradients(d_enc, stack, np.zeros(1, dtype=np.int64), obs, arctan)
+    return d_lam[0], d_obs
 
 
 @nb.njit(**_JIT)
@@ -441,6 +475,82 @@ def double_q_loss(q_s, q_next_x, q_next_y, actions, rewards, terminated, gamma, 
         for a in range(count):
             q_sum += q_s[b, a]
     return td_sum / batch, gap_sum / batch, q_sum / (batch * count), dq
+
+
+@nb.njit(**_JIT)
+def stacked_update(phi, lam, nu, x_slot, double_q, obs, next_obs, actions, rewards, terminated, gamma, alpha, delta,
+                   arctan, cz, signs):
+    """One update of S independent learners in one pass: the gradients of each member's
+    loss (``learners.Learner.update``) for the network it updates, and its statistics.
+
+    Member ``m`` owns networks ``m`` and ``S + m`` of the stacks ``phi`` ``(2S, L+1, n, 3)``,
+    ``lam`` ``(2S, L, n)``, ``nu`` ``(2S, A)`` (A and B, or online and target); it updates
+    ``X = x_slot[m] S + m`` against ``Y = (1 - x_slot[m]) S + m`` on its batch ``obs[m]``,
+    ``next_obs[m]`` ``(B, n)``, ``actions[m]``, ... With ``double_q[m]`` the target is
+    ``Q_Y(s', argmax Q_X(s'))``, else ``max_a Q_Y(s', a)`` (the target network). Rows: X(s) of
+    every member (differentiated), X(s') of the double-Q members, Y(s') of every member.
+    Returns ``(stats (S, 3): TD loss, conservative gap, mean Q; d_phi (S, L+1, n, 3);
+    d_lam (S, L, n); d_nu (S, A))``.
+    """
+    members, batch, n = obs.shape
+    count = nu.shape[1]
+    doubles = 0
+    for m in range(members):
+        if double_q[m]:
+            doubles += 1
+    total = (2 * members + doubles) * batch
+    rows = np.empty((total, n))
+    net = np.empty(total, dtype=np.int64)
+    member_net = np.empty(members, dtype=np.int64)
+    next_x_row = np.full(members, -1, dtype=np.int64)
+    first_y = (members + doubles) * batch
+    i = members * batch
+    for m in range(members):
+        x = x_slot[m] * members + m
+        member_net[m] = x
+        if double_q[m]:
+            next_x_row[m] = i
+            i += batch
+        for b in range(batch):
+            r, ry = m * batch + b, first_y + m * batch + b
+            net[r], net[ry] = x, (1 - x_slot[m]) * members + m
+            if double_q[m]:
+                net[next_x_row[m] + b] = x
+            for q in range(n):
+                rows[r, q], rows[ry, q] = obs[m, b, q], next_obs[m, b, q]
+                if double_q[m]:
+                    rows[next_x_row[m] + b, q] = next_obs[m, b, q]
+    kept = members * batch
+    expectations, gates, states = q_forward(phi, lam, net, rows, arctan, cz, signs, kept)
+    stats = np.empty((members, 3))
+    dq = np.empty((kept, count))
+    q_s, q_next_x, q_next_y = np.empty((batch, count)), np.empty((batch, count)), np.empty((batch, count))
+    for m in range(members):
+        x, y = member_net[m], (1 - x_slot[m]) * members + m
+        for b in range(batch):
+            for a in range(count):
+                q_s[b, a] = expectations[m * batch + b, a] * nu[x, a]
+                q_next_y[b, a] = expectations[first_y + m * batch + b, a] * nu[y, a]
+                if double_q[m]:
+                    q_next_x[b, a] = expectations[next_x_row[m] + b, a] * nu[x, a]
+                else:  # argmax of the target network's own values: its max
+                    q_next_x[b, a] = q_next_y[b, a]
+        td, gap, mean_q, dq_m = double_q_loss(q_s, q_next_x, q_next_y, actions[m], rewards[m], terminated[m],
+                                              gamma[m], alpha[m], delta[m])
+        stats[m, 0], stats[m, 1], stats[m, 2] = td, gap, mean_q
+        for b in range(batch):
+            for a in range(count):
+                dq[m * batch + b, a] = dq_m[b, a]
+    d_exp = np.empty((kept, count))
+    d_nu = np.zeros((members, count))
+    for r in range(kept):
+        m = r // batch
+        for a in range(count):
+            d_exp[r, a] = dq[r, a] * nu[member_net[m], a]
+            d_nu[m, a] += dq[r, a] * expectations[r, a]
+    d_phi, d_enc = stacked_backward(phi, member_net, gates, states, cz, signs, d_exp)
+    d_lam = stacked_input_gradients(d_enc, lam, member_net, rows[:kept], arctan)[0]
+    return stats, d_phi, d_lam, d_nu
 
 
 @nb.njit(**_JIT)

@@ -1,0 +1,236 @@
+"""Sweeps at the cost of one run: S independent training runs of one circuit shape, updated
+together.
+
+Each member is a ``Learner`` of its own (config, parameters, Adam state, learning-rate
+schedule, replay sampler with its own ``numpy`` Generator, seeded as a single run is), and
+ends where the same run made alone ends. What is shared is the computation: the members'
+parameters live in stacked arrays ``(2, S, ...)`` (slot 0: A or the online network; slot 1: B
+or the target network) of which every member's networks hold views, so
+
+- with the compiled backend one kernel call (``kernels.stacked_update``) runs the forward
+  passes of all ``S x B`` samples (each row with its member's parameters), every member's
+  loss and one backward sweep, and returns every member's gradients;
+- one Adam step updates all members at once, elementwise as ``optim.Adam`` does, with each
+  member's own step count and learning-rate factor;
+- the numpy backend (the reference) computes each member's gradients with its own
+  ``Learner.gradients`` and shares the rest, so the stacked bookkeeping is tested on both.
+
+Members may differ in seed, ``alpha``, ``gamma``, ``huber_delta``, the learning-rate
+schedule, ``target_update_interval`` and learner preset (double Q or a target network, e.g.
+CQ2L with CQ2L/D, CQ2L/C and VQ-DQN), as long as their circuits share one shape
+(``stack_key``): quantum circuits of the same qubits, layers, observables and encoding, and
+the same batch size. Members step in lockstep, so they start from the same update count.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cq2l_ros.data.dataset import ReplayBuffer, Transitions
+from cq2l_ros.learners import Learner, LearnerConfig, UpdateStats
+from cq2l_ros.qfunctions import QuantumQ
+from cq2l_ros.training import RunRecord, TrainResult, check_can_train
+
+
+def stack_key(config: LearnerConfig) -> tuple | None:
+    """What members must share to train in one stacked computation (``None``: not stackable,
+    e.g. an MLP or a single-qubit circuit, which keep the process pool).
+    """
+    if config.qfunction != "quantum":
+        return None
+    return config.env_id, config.n_layers, config.encoding, config.batch_size
+
+
+def _slots(learner: Learner) -> tuple[str, str]:
+    return ("A", "B") if learner.config.double_q else ("online", "target")
+
+
+class StackedLearner:
+    """S ``Learner`` members updated together; each stays a complete ``Learner`` (checkpoints,
+    greedy policy, resume) whose arrays are views into the stacks.
+    """
+
+    def __init__(self, members: Sequence[Learner]) -> None:
+        if not members:
+            raise ValueError("a stacked learner needs at least one member")
+        self.members = list(members)
+        first = self.members[0]
+        shape = self._shape(first)
+        for m in self.members:
+            if stack_key(m.config) is None or self._shape(m) != shape or m.config.batch_size != first.config.batch_size:
+                raise ValueError("stacked members must share one quantum circuit shape and batch size")
+            if m.updates != first.updates:
+                raise ValueError("stacked members must start from the same update count")
+        circuit = first.networks[_slots(first)[0]].circuit
+        self.kernels = circuit.kernels
+        self._circuit = circuit
+        self._arctan = first.networks[_slots(first)[0]].encoding == "arctan"
+        self._scale = getattr(first.networks[_slots(first)[0]], "input_scale", None)
+        size = len(self.members)
+        self.double_q = np.array([m.config.double_q for m in self.members])
+        self.gamma = np.array([m.config.gamma for m in self.members])
+        self.alpha = np.array([m.config.alpha for m in self.members])
+        self.delta = np.array([m.config.huber_delta for m in self.members])
+        names = list(first.networks[_slots(first)[0]].params)
+        betas_eps = {(opt.betas, opt.eps) for m in self.members for opt in m.optimizers.values()}
+        if len(betas_eps) != 1:
+            raise ValueError("stacked members must share Adam's betas and eps")
+        (self._betas, self._eps), = betas_eps
+        # Stacks (2, S, ...) hold every member's values; the members' arrays become views of them.
+        self.params = {k: np.stack([[m.networks[_slots(m)[j]].params[k] for m in self.members] for j in (0, 1)])
+                       for k in names}
+        zeros = {k: np.zeros_like(v[0, 0]) for k, v in self.params.items()}
+        self.moments = {}
+        for key in ("m", "v"):
+            self.moments[key] = {
+                k: np.stack([[getattr(m.optimizers[_slots(m)[j]], key)[k] if _slots(m)[j] in m.optimizers else zeros[k]
+                              for m in self.members] for j in (0, 1)]) for k in names}
+        for i, m in enumerate(self.members):
+            for j, slot in enumerate(_slots(m)):
+                m.networks[slot].params = {k: self.params[k][j, i] for k in names}
+                if slot in m.optimizers:
+                    opt = m.optimizers[slot]
+                    opt.qfunction = m.networks[slot]
+                    opt.m = {k: self.moments["m"][k][j, i] for k in names}
+                    opt.v = {k: self.moments["v"][k][j, i] for k in names}
+        self._rates = {k: np.array([m.optimizers[_slots(m)[0]].rates[k] for m in self.members]) for k in names}
+        self._all = np.arange(size)
+
+    @staticmethod
+    def _shape(learner: Learner) -> tuple:
+        q = learner.networks[_slots(learner)[0]]
+        if not isinstance(q, QuantumQ) or not getattr(q, "direct", True):
+            raise ValueError("stacked members must be quantum circuits with one input per qubit")
+        return q._shape_key()
+
+    @property
+    def size(self) -> int:
+        """Number of members S."""
+        return len(self.members)
+
+    @property
+    def updates(self) -> int:
+        """The update count every member shares."""
+        return self.members[0].updates
+
+    def init_from_data(self, obs: np.ndarray) -> None:
+        """Every member's ``Learner.init_from_data`` (in place, so the stacks see it)."""
+        for m in self.members:
+            m.init_from_data(obs)
+
+    def update(self, batches: Sequence[Transitions]) -> list[UpdateStats]:
+        """One gradient step of every member on its own batch (``batches[i]`` for member i)."""
+        if len(batches) != self.size:
+            raise ValueError(f"{len(batches)} batches for {self.size} members")
+        x_slot = np.where(self.double_q, self.updates % 2, 0).astype(np.int64)
+        if self.kernels is None:
+            names, grads, stats = [], [], []
+            for m, batch in zip(self.members, batches):
+                name, g, s = m.gradients(batch)
+                names.append(name)
+                grads.append(g)
+                stats.append(s)
+            stacked = {k: np.stack([g[k] for g in grads]) for k in self.params}
+        else:
+            stacked, stats = self._compiled_gradients(x_slot, batches)
+        self._adam_step(x_slot, stacked)
+        for i, m in enumerate(self.members):
+            m.updates += 1
+            if not m.config.double_q and m.updates % m.config.target_update_interval == 0:
+                for p in self.params.values():
+                    p[1, i] = p[0, i]
+        return stats
+
+    def _compiled_gradients(self, x_slot: np.ndarray, batches: Sequence[Transitions]
+                            ) -> tuple[dict[str, np.ndarray], list[UpdateStats]]:
+        obs = np.stack([b.obs for b in batches])
+        next_obs = np.stack([b.next_obs for b in batches])
+        if self._scale is not None:  # the kernels take the scaled observations, as QuantumQ's compiled path
+            obs, next_obs = obs * self._scale, next_obs * self._scale
+        p, c = self.params, self._circuit
+        size = self.size
+        stats, d_phi, d_lam, d_nu = self.kernels.stacked_update(
+            p["phi"].reshape((2 * size,) + p["phi"].shape[2:]), p["lam"].reshape((2 * size,) + p["lam"].shape[2:]),
+            p["nu"].reshape(2 * size, -1), x_slot, self.double_q, obs, next_obs,
+            np.stack([b.actions for b in batches]), np.stack([b.rewards for b in batches]),
+            np.stack([b.terminated for b in batches]), self.gamma, self.alpha, self.delta, self._arctan,
+            c.cz_diagonal, c.observable_signs)
+        return {"phi": d_phi, "lam": d_lam, "nu": d_nu}, [UpdateStats(*row) for row in stats.tolist()]
+
+    def _adam_step(self, x_slot: np.ndarray, grads: dict[str, np.ndarray]) -> None:
+        """``optim.Adam.step`` of every member's updated network at once, elementwise the same."""
+        optimizers = [m.optimizers[_slots(m)[x]] for m, x in zip(self.members, x_slot.tolist())]
+        scales = [m.lr_scale() for m in self.members]
+        b1, b2 = self._betas
+        for opt in optimizers:
+            opt.t += 1
+        c1 = np.array([1.0 - b1**opt.t for opt in optimizers])
+        c2 = np.array([1.0 - b2**opt.t for opt in optimizers])
+        one_slot = bool(np.all(x_slot == x_slot[0]))
+        for k, stack in self.params.items():
+            g = grads[k]
+            tail = (1,) * (g.ndim - 1)
+            coef = np.array([s * r for s, r in zip(scales, self._rates[k].tolist())]).reshape((-1,) + tail)
+            d1, d2 = c1.reshape((-1,) + tail), c2.reshape((-1,) + tail)
+            if one_slot:  # views: updated in place
+                param, m, v = stack[x_slot[0]], self.moments["m"][k][x_slot[0]], self.moments["v"][k][x_slot[0]]
+            else:
+                index = (x_slot, self._all)
+                param, m, v = stack[index], self.moments["m"][k][index], self.moments["v"][k][index]
+            m *= b1
+            m += (1.0 - b1) * g
+            v *= b2
+            v += (1.0 - b2) * g * g
+            param -= coef * (m / d1) / (np.sqrt(v / d2) + self._eps)
+            if not one_slot:
+                stack[index], self.moments["m"][k][index], self.moments["v"][k][index] = param, m, v
+
+
+def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, batch_size: int) -> list[Transitions]:
+    """Each member's batch, drawn from its own Generator exactly as ``ReplayBuffer.sample``
+    draws it, from the buffer's ``rows``; gathered in one indexing.
+    """
+    index = np.concatenate([m.rng.integers(0, rows.shape[0], size=batch_size) for m in learners])
+    whole = Transitions.from_rows(rows[index], obs_dim)
+    return [whole.take(slice(i * batch_size, (i + 1) * batch_size)) for i in range(len(learners))]
+
+
+def train_stacked(
+    learners: Sequence[Learner],
+    dataset: Transitions,
+    steps: int,
+    eval_every: int = 1000,
+    eval_episodes: int = 10,
+    checkpoint_paths: Sequence[str | Path | None] | None = None,
+    checkpoint_every: int = 0,
+    metadata: Sequence[dict[str, Any] | None] | None = None,
+    candidate_every: int = 0,
+    keep_candidates: int = 5,
+) -> list[TrainResult]:
+    """``training.train_offline`` for every member at once, with one ``RunRecord`` each (curve,
+    checkpoints, candidates); each member's ``train_seconds`` is its share of the stacked
+    update time (the group's time over S).
+    """
+    size = len(learners)
+    paths = list(checkpoint_paths) if checkpoint_paths is not None else [None] * size
+    metas = list(metadata) if metadata is not None else [None] * size
+    for learner in learners:
+        check_can_train(learner, dataset, steps)
+    stack = StackedLearner(learners)
+    stack.init_from_data(dataset.obs)
+    records = [RunRecord(m, steps, eval_every, eval_episodes, path, checkpoint_every, meta, None, candidate_every,
+                         keep_candidates) for m, path, meta in zip(stack.members, paths, metas)]
+    rows = ReplayBuffer.of(dataset).transitions().to_rows(np.float64)
+    batch_size, obs_dim = learners[0].config.batch_size, dataset.obs_dim
+    while stack.updates < steps:
+        t0 = time.perf_counter()
+        stats = stack.update(sample_batches(stack.members, rows, obs_dim, batch_size))
+        share = (time.perf_counter() - t0) / size
+        for record, s in zip(records, stats):
+            record.after_update(s, share)
+    return [record.finish() for record in records]
