@@ -60,6 +60,8 @@ class RobotSummary:
     terminated: int = 0
     truncated: int = 0
     episodes: int = 0
+    #: Bag time of each transition's next observation (when it was complete), int64 ns.
+    times_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
 
     @property
     def dropped(self) -> int:
@@ -73,7 +75,8 @@ class RobotSummary:
 
     def to_dict(self) -> dict[str, Any]:
         """All counts (JSON-ready)."""
-        return {**asdict(self), "dropped": self.dropped, "skipped_total": self.skipped_total}
+        counts = {k: v for k, v in asdict(self).items() if k != "times_ns"}
+        return {**counts, "dropped": self.dropped, "skipped_total": self.skipped_total}
 
     def line(self) -> str:
         """A one-line human summary."""
@@ -208,6 +211,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, obs_times: list[int], ob
         obs=obs[index], actions=np.asarray(actions, dtype=np.int64), rewards=rewards[index],
         next_obs=next_obs[index], terminated=done[index], truncated=np.asarray(truncated, dtype=bool),
     )
+    summary.times_ns = times[1:][index]
     summary.transitions = len(result)
     summary.terminated = int(result.terminated.sum())
     summary.truncated = int(result.truncated.sum())
