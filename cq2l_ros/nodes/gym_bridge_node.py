@@ -89,7 +89,8 @@ from cq2l_ros.nodes.common import (
     OBSERVATION_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
-    declare,
+    Param,
+    declare_parameters,
     diagnostic_array,
     float_array_msg,
     run,
@@ -144,30 +145,39 @@ class SimulatedRobot:
 class GymBridgeNode(Node):
     """A state machine driven by answers and a timeout timer; never blocks the executor."""
 
+    #: ``timeout`` and ``grace`` stay read-only: the pairing above needs the bound on lateness
+    #: to hold for every copy in flight, and a lowered bound would not for copies already sent.
+    PARAMETERS = (
+        Param("env_id", "CartPole-v0", f"environment: one of {', '.join(ENVS)}"),
+        Param("episodes", 10, "episodes to play", minimum=1, maximum=protocol.MAX_EPISODES, attribute="episodes"),
+        Param("mode", "greedy", "greedy (policy), random, or epsilon (epsilon-greedy over it)", choices=MODES,
+              attribute="mode"),
+        Param("epsilon", 0.1, "random-action probability in epsilon mode", minimum=0.0, maximum=1.0, live=True,
+              attribute="epsilon"),
+        Param("timeout", 1.0, "seconds after which an answer counts as late", minimum=0.001, attribute="timeout"),
+        Param("grace", 1.0, "further seconds a late answer is waited for before the observation is re-sent; "
+              "also the quiet time that settles a re-sent one", minimum=0.001, attribute="grace"),
+        Param("startup_timeout", 60.0, "seconds to wait for a first answer", minimum=0.1, attribute="startup_timeout"),
+        Param("seed", 0, "seed of the episodes (validation reset seeds) and of random actions", minimum=0,
+              maximum=protocol.MAX_RUN_SEEDS - 1),
+        Param("publish_transitions", True, "publish transitions on cq2l/transitions", attribute="publish_transitions"),
+        Param("summary_file", "", "write the summary as JSON here ('' = don't)", attribute="summary_file"),
+        Param("split", protocol.VALIDATION, f"the protocol's reset seeds to play: {' or '.join(protocol.SPLITS)}",
+              choices=tuple(protocol.SPLITS), attribute="split"),
+        Param("interface", "lockstep", "lockstep (observation -> action -> step) or robot (joint_states at "
+              "rate_hz, commands on cmd)", choices=INTERFACES, attribute="interface"),
+        Param("rate_hz", 0.0, "robot interface: ticks per second (0 = the task's own time step, real time)",
+              minimum=0.0, maximum=100_000.0, attribute="rate_hz"),
+        Param("command_type", COMMAND_TYPES[0], f"robot interface: type of the cmd topic, one of "
+              f"{', '.join(COMMAND_TYPES)}", choices=COMMAND_TYPES, attribute="command_type"),
+        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
+              attribute="warn_period"),
+    )
+
     def __init__(self, **kwargs) -> None:
         super().__init__("gym_bridge_node", **kwargs)
-        env_id = declare(self, "env_id", "CartPole-v0", f"environment: one of {', '.join(ENVS)}")
-        self.episodes = declare(self, "episodes", 10, "episodes to play", minimum=1,
-                                maximum=protocol.MAX_EPISODES)
-        self.mode = declare(self, "mode", "greedy", "greedy (policy), random, or epsilon (epsilon-greedy over it)")
-        self.epsilon = declare(self, "epsilon", 0.1, "random-action probability in epsilon mode", minimum=0.0, maximum=1.0)
-        self.timeout = declare(self, "timeout", 1.0, "seconds after which an answer counts as late", minimum=0.001)
-        self.grace = declare(self, "grace", 1.0, "further seconds a late answer is waited for before the observation "
-                             "is re-sent; also the quiet time that settles a re-sent one", minimum=0.001)
-        self.startup_timeout = declare(self, "startup_timeout", 60.0, "seconds to wait for a first answer", minimum=0.1)
-        seed = declare(self, "seed", 0, "seed of the episodes (validation reset seeds) and of random actions",
-                       minimum=0, maximum=protocol.MAX_RUN_SEEDS - 1)
-        self.publish_transitions = declare(self, "publish_transitions", True, "publish transitions on cq2l/transitions")
-        self.summary_file = declare(self, "summary_file", "", "write the summary as JSON here ('' = don't)")
-        self.split = declare(self, "split", protocol.VALIDATION,
-                             f"the protocol's reset seeds to play: {' or '.join(protocol.SPLITS)}")
-        self.interface = declare(self, "interface", "lockstep",
-                                 "lockstep (observation -> action -> step) or robot (joint_states at rate_hz, "
-                                 "commands on cmd)")
-        self.rate_hz = declare(self, "rate_hz", 0.0, "robot interface: ticks per second (0 = the task's own "
-                               "time step, real time)", minimum=0.0, maximum=100_000.0)
-        self.command_type = declare(self, "command_type", COMMAND_TYPES[0],
-                                    f"robot interface: type of the cmd topic, one of {', '.join(COMMAND_TYPES)}")
+        values = declare_parameters(self, self.PARAMETERS)
+        env_id, seed = values["env_id"], values["seed"]
         if env_id not in ENVS:
             raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
         if self.mode not in MODES:
@@ -281,14 +291,14 @@ class GymBridgeNode(Node):
                 self.discarded += 1
                 self.get_logger().warning(
                     f"discarded an answer to an observation already re-sent and answered: an answer took longer "
-                    f"than timeout + grace ({self.timeout + self.grace:g}s)", throttle_duration_sec=5.0)
+                    f"than timeout + grace ({self.timeout + self.grace:g}s)", throttle_duration_sec=self.warn_period)
             if self.copies_answered >= self.copies:
                 self._send(new=True)
             return
         self.answered_any = True
         action = int(msg.data)
         if not 0 <= action < self.spec.n_actions:
-            self.get_logger().warning(f"action {action} out of range; counted as missing", throttle_duration_sec=5.0)
+            self.get_logger().warning(f"action {action} out of range; counted as missing", throttle_duration_sec=self.warn_period)
             self.missing += 1
             self._send(new=False)  # the copy in flight is answered: a new copy is the only one
             return
@@ -334,7 +344,7 @@ class GymBridgeNode(Node):
             self.missing += 1
             self.get_logger().warning(
                 f"no action within timeout + grace ({self.timeout + self.grace:g}s); re-sending "
-                f"(missing: {self.missing})", throttle_duration_sec=5.0)
+                f"(missing: {self.missing})", throttle_duration_sec=self.warn_period)
         self._send(new=False)
 
     # ---- robot interface ---------------------------------------------------------------------
@@ -384,7 +394,7 @@ class GymBridgeNode(Node):
         value = float(msg.data) if hasattr(msg, "data") else float(twist.linear.x)
         if not math.isfinite(value):
             self.rejected_commands += 1
-            self.get_logger().warning(f"command {value} ignored: not finite", throttle_duration_sec=5.0)
+            self.get_logger().warning(f"command {value} ignored: not finite", throttle_duration_sec=self.warn_period)
             return
         answered = stamp_of(msg)
         answered = answered if answered is not None else self.state_stamp_ns
