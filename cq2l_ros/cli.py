@@ -232,7 +232,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     """`cq2l train`: offline training from bags."""
     from cq2l_ros.checkpoint import Checkpoint, CheckpointError
     from cq2l_ros.learners import PRESETS, Learner
-    from cq2l_ros.training import train_offline, write_curve_csv
+    from cq2l_ros.training import train_offline
 
     args.learner_given = args.learner is not None
     args.learner = args.learner or "cq2l"
@@ -292,6 +292,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         learner, data, args.steps, args.eval_every, args.eval_episodes,
         ckpt_path, args.checkpoint_every, meta, progress, args.checkpoint_every, args.candidates,
     )
+    summary, text = finish_train_run(args, out, env_id, described, learner, result, held_out, changes, earlier)
+    _emit(args, summary, text)
+    return 0
+
+
+def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described: str, learner, result, held_out,
+                     changes: list[str], earlier: list) -> tuple[dict[str, Any], str]:
+    """What `cq2l train` writes after its updates (curve.csv, the selection files with
+    --select) and its summary and line: ``(summary, text)``. Shared by cmd_train and the
+    vectorised sweep, whose members end as `cq2l train` runs.
+    """
+    from cq2l_ros.training import write_curve_csv
+
+    ckpt_path = out / "checkpoint.json"
     write_curve_csv(out / "curve.csv", result.curve)
     by_updates = {int(c.metadata["updates"]): c for c in earlier + result.candidates}  # this run's win a tie
     candidates = [by_updates[u] for u in sorted(by_updates)][-args.candidates:]
@@ -314,8 +328,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                         "selection": str(out / SELECTION_NAME)})
         text += (f"; {args.select} selected the policy at {selection['selected_updates']} updates "
                  f"(validation return {selection['selected_validation_return']:.1f}): {selection['path']}")
-    _emit(args, summary, text)
-    return 0
+    return summary, text
 
 
 #: Where ``cq2l train --select`` writes, inside --out: the candidates, the selected policy and the scores.
@@ -454,7 +467,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} is a file, not a folder")
     try:
-        results = run_sweep(members, [str(b) for b in args.bags], common, out, args.jobs, on_result, args.ray)
+        results = run_sweep(members, [str(b) for b in args.bags], common, out, args.jobs, on_result, args.ray,
+                            args.vectorise)
     except RuntimeError as err:
         raise CliError(str(err)) from None
     counts = {s: sum(r.status == s for r in results) for s in ("ok", "skipped", "failed")}
@@ -710,6 +724,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints (default 1000)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process and one BLAS thread each "
                    "(default 1; use the number of cores)")
+    p.add_argument("--vectorise", action="store_true", help="train the members whose circuits share a shape "
+                   "(quantum, one depth, encoding and batch size) in groups, each group one stacked computation in "
+                   "one process, --jobs groups at a time; results equal the separate runs to rounding (others run "
+                   "alone)")
     p.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
                    help="run the members as Ray tasks: alone, on a local Ray instance of --jobs CPUs; with an address "
                    "(auto, ray://head:10001), on that cluster (needs Ray installed and shared storage for bags and --out)")

@@ -5,6 +5,14 @@ runs fill N cores without fighting over them), written to ``OUT/<member>/`` exac
 ``cq2l train --out OUT/<member>`` run would be, plus ``result.json`` (its summary). A member
 whose ``result.json`` exists is skipped, so an interrupted sweep is resumed by running the same
 command again. A member that fails is reported with its one-line reason; the others go on.
+
+With ``vectorise`` the members whose circuits share a shape (``stacked.stack_key``: quantum
+circuits of one depth and encoding, one batch size; any seeds, alphas, schedules, CQ2L and its
+ablations) train in groups, each group in one process as one stacked computation
+(``stacked.train_stacked``), and ``jobs`` groups run at once (a shape group is split so that
+there are at least ``jobs`` groups). Each member still ends as its own ``cq2l train`` run would
+(the same folder, files and summary; parameters equal to rounding). Members of no shared shape
+(the MLP, the single-qubit circuit, a shape of one member) run on the process pool as before.
 """
 
 from __future__ import annotations
@@ -69,6 +77,7 @@ def run_sweep(
     jobs: int = 1,
     on_result: Callable[[MemberResult, int, int], None] | None = None,
     ray_address: str | None = None,
+    vectorise: bool = False,
 ) -> list[MemberResult]:
     """Run every member not done yet, ``jobs`` at a time; write ``out/sweep.json`` at the end.
 
@@ -77,6 +86,7 @@ def run_sweep(
     address, e.g. ``ray://head:10001`` or ``auto``) the members run as Ray tasks of one CPU
     each instead of on the local pool; a local instance gets ``jobs`` CPUs, a cluster's CPUs are its own.
     Every node of a cluster must see the bags and ``out`` at the same paths (shared storage).
+    With ``vectorise``, members sharing a circuit shape run in stacked groups (module docstring).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -101,14 +111,30 @@ def run_sweep(
         if on_result is not None:
             on_result(result, len(results), len(members))
 
-    argvs = [member_command(m, bags, common, out) for m in todo]
+    if vectorise:
+        groups, todo = vectorised_groups(todo, bags, common, out, jobs)
+    else:
+        groups = []
+    argvs = [member_command(m, bags, common, out) for m in todo] + [group_command(g, bags, common, out) for g in groups]
+    units: list[tuple[Member, ...]] = [(m,) for m in todo] + [tuple(g) for g in groups]
+    n_alone = len(todo)
+
+    def unit_finished(unit: tuple[Member, ...], outcome: dict[str, Any]) -> None:
+        if units.index(unit) < n_alone:
+            finished(unit[0], outcome)
+            return
+        report = outcome.get("summary", {})  # a group prints {"members": {name: outcome}, "error"?}
+        error = report.get("error") or outcome.get("error") or "no result"
+        for member in unit:
+            finished(member, report.get("members", {}).get(member.name, {"status": "failed", "error": error}))
+
     if ray_address is not None:
-        _run_on_ray(todo, argvs, ray_address, jobs, finished)
+        _run_on_ray(units, argvs, ray_address, jobs, unit_finished)
     else:
         with ThreadPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(run_command, argv): m for m, argv in zip(todo, argvs)}
+            futures = {pool.submit(run_command, argv): unit for unit, argv in zip(units, argvs)}
             for future in as_completed(futures):
-                finished(futures[future], future.result())
+                unit_finished(futures[future], future.result())
     order = {m.name: i for i, m in enumerate(members)}
     results.sort(key=lambda r: order[r.member.name])
     report = [{"name": r.member.name, "settings": r.member.settings, "status": r.status, "error": r.error,
@@ -132,9 +158,9 @@ def run_command(argv: list[str]) -> dict[str, Any]:
     return {"status": "ok", "summary": json.loads(proc.stdout)}
 
 
-def _run_on_ray(members: Sequence[Member], argvs: list[list[str]], address: str, local_cpus: int,
-                finished: Callable[[Member, dict[str, Any]], None]) -> None:
-    """Members as Ray tasks of one CPU each; imported only here, so nothing else needs Ray."""
+def _run_on_ray(members: Sequence[Any], argvs: list[list[str]], address: str, local_cpus: int,
+                finished: Callable[[Any, dict[str, Any]], None]) -> None:
+    """Members (or groups of them) as Ray tasks of one CPU each; imported only here, so nothing else needs Ray."""
     try:
         import ray
     except ImportError:
@@ -156,3 +182,111 @@ def _run_on_ray(members: Sequence[Member], argvs: list[list[str]], address: str,
     finally:
         if started_here:
             ray.shutdown()
+
+
+# ---- vectorised groups ----------------------------------------------------------------
+
+
+def member_arguments(member: Member, bags: Sequence[str], common: Sequence[str], out: Path) -> Any:
+    """The ``cq2l train`` arguments of ``member``, parsed as ``cq2l train`` parses them."""
+    from cq2l_ros.cli import build_parser
+
+    return build_parser().parse_args(member.train_argv(bags, common, out))
+
+
+def vectorised_groups(members: Sequence[Member], bags: Sequence[str], common: Sequence[str], out: Path, jobs: int
+                      ) -> tuple[list[list[Member]], list[Member]]:
+    """``(groups, alone)``: members of one circuit shape in groups (split until there are at
+    least ``jobs`` of them, while a group has two members or more), the others alone.
+    """
+    from cq2l_ros.cli import learner_overrides
+    from cq2l_ros.learners import make_config
+    from cq2l_ros.stacked import stack_key
+
+    shapes: dict[tuple, list[Member]] = {}
+    alone: list[Member] = []
+    for member in members:
+        args = member_arguments(member, bags, common, out)
+        try:
+            key = stack_key(make_config(args.learner or "cq2l", **learner_overrides(args)))
+        except ValueError:
+            key = None  # its own run reports the reason
+        if key is None:
+            alone.append(member)
+        else:
+            shapes.setdefault(key, []).append(member)
+    groups = [g for g in shapes.values() if len(g) > 1]
+    alone += [g[0] for g in shapes.values() if len(g) == 1]
+    while 0 < len(groups) < jobs and max(len(g) for g in groups) > 1:
+        largest = max(groups, key=len)
+        groups.remove(largest)
+        half = (len(largest) + 1) // 2
+        groups += [largest[:half], largest[half:]]
+    return groups, alone
+
+
+def group_command(group: Sequence[Member], bags: Sequence[str], common: Sequence[str], out: Path) -> list[str]:
+    """The command line of one vectorised group: ``python -m cq2l_ros.sweep GROUP_JSON``."""
+    spec = {"members": [{"name": m.name, "settings": m.settings} for m in group], "bags": list(bags),
+            "common": list(common), "out": str(out)}
+    return [sys.executable, "-m", "cq2l_ros.sweep", json.dumps(spec)]
+
+
+def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str], out: Path) -> dict[str, Any]:
+    """Train ``group`` as one stacked computation; every member written as its ``cq2l train``
+    run (``cli.finish_train_run``). ``{"members": {name: {"status", "summary" | "error"}}}``:
+    a member whose settings ``cq2l train`` refuses fails alone, with its reason.
+    """
+    from cq2l_ros.cli import CliError, _hold_out, finish_train_run, load_dataset, train_config
+    from cq2l_ros.learners import PRESETS, Learner
+    from cq2l_ros.stacked import train_stacked
+
+    outcomes: dict[str, dict[str, Any]] = {}
+    ready = []
+    for member in group:
+        args = member_arguments(member, bags, common, out)
+        args.learner = args.learner or "cq2l"
+        folder = Path(args.out)
+        if args.learner not in PRESETS:
+            outcomes[member.name] = {"status": "failed", "error": f"cq2l train: error: unknown learner {args.learner!r}"}
+        elif folder.exists() and not folder.is_dir():
+            outcomes[member.name] = {"status": "failed",
+                                     "error": f"cq2l train: error: --out {folder} is a file, not a folder"}
+        else:
+            ready.append((member, args))
+    if not ready:
+        return {"members": outcomes}
+    first = ready[0][1]
+    try:
+        data, env_id, described = load_dataset(first)  # one dataset: the flags of every member are `common`
+        held_out = None
+        if first.select != "none":
+            data, held_out, described = _hold_out(data, first.holdout, described)
+        learners = [Learner(train_config(args, env_id)) for _, args in ready]
+    except (CliError, ValueError) as err:
+        return {"error": f"cq2l train: error: {err}", "members": outcomes}
+    metas = [{"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner,
+              "holdout_fraction": args.holdout if held_out is not None else None} for _, args in ready]
+    results = train_stacked(learners, data, first.steps, first.eval_every, first.eval_episodes,
+                            [Path(args.out) / "checkpoint.json" for _, args in ready], first.checkpoint_every, metas,
+                            first.checkpoint_every, first.candidates)
+    for (member, args), learner, result in zip(ready, learners, results):
+        summary, _ = finish_train_run(args, Path(args.out), env_id, described, learner, result, held_out, [], [])
+        summary["vectorised_group"] = len(ready)
+        outcomes[member.name] = {"status": "ok", "summary": summary}
+    return {"members": outcomes}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cq2l_ros.sweep GROUP_JSON``: run one vectorised group, print its outcomes as JSON."""
+    spec = json.loads((list(argv) if argv is not None else sys.argv[1:])[0])
+    group = [Member(m["name"], dict(m["settings"])) for m in spec["members"]]
+    print(json.dumps(run_group(group, spec["bags"], spec["common"], Path(spec["out"]))))
+    return 0
+
+
+if __name__ == "__main__":
+    from cq2l_ros.threads import limit_threads
+
+    limit_threads()  # before numpy loads its BLAS, as every entry point
+    sys.exit(main())

@@ -81,3 +81,28 @@ def test_bad_sweep_values_are_one_line_errors_before_anything_runs(bag, tmp_path
     err = capsys.readouterr().err.strip()
     assert err.startswith("cq2l sweep: error:") and reason in err and "\n" not in err
     assert not out.exists()
+
+
+def test_vectorised_sweep_members_are_the_runs_made_alone(bag, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    (out / "learner-cq2l_d_seed-0").mkdir(parents=True)
+    (out / "learner-cql_mlp_seed-0").mkdir()
+    (out / "learner-cq2l_seed-1").write_text("not a folder")  # fails alone; its group goes on
+    argv = ["sweep", bag, *COMMON, "--learner", "cq2l,cq2l_d,cql_mlp", "--seeds", "0:2", "--vectorise", "--jobs", "2",
+            "--out", str(out), "--json", "--quiet"]
+    assert main(argv) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["ok"] == 5 and summary["failed"] == 1
+    assert summary["failures"] == [f"learner-cq2l_seed-1: cq2l train: error: --out {out / 'learner-cq2l_seed-1'} "
+                                   "is a file, not a folder"]
+    alone = tmp_path / "alone"
+    assert main(["train", bag, *COMMON, "--learner", "cq2l_d", "--seed", "1", "--out", str(alone), "--quiet"]) == 0
+    capsys.readouterr()
+    member = out / "learner-cq2l_d_seed-1"
+    assert sorted(p.name for p in member.iterdir()) == sorted([p.name for p in alone.iterdir()] + ["result.json"])
+    want, got = params(alone / "checkpoint.json"), params(member / "checkpoint.json")
+    assert want.keys() == got.keys() and all(np.allclose(want[k], got[k], rtol=0, atol=1e-9) for k in want)
+    result = json.loads((member / "result.json").read_text())
+    assert result["vectorised_group"] >= 2 and result["updates"] == 12 and result["learner"] == "cq2l_d"
+    assert "vectorised_group" not in json.loads((out / "learner-cql_mlp_seed-1" / "result.json").read_text())
+    assert json.loads((member / "selection.json").read_text())["criterion"] == "fqe"
