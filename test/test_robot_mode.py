@@ -114,7 +114,7 @@ def test_robot_bridge_publishes_joint_states_and_applies_the_newest_command(grap
     assert fresh, summary  # at 50 Hz an answer takes far less than a tick
     assert [summary["returns"][i] for i in fresh] == [direct[i] for i in fresh]
     assert summary["commands"] > 0 and summary["latency_p50_ms"] > 0
-    assert summary["ticks"] == summary["steps"] + 1  # one reset tick between the two episodes
+    assert summary["ticks"] == summary["steps"] + 2  # a reset and a start tick between the two episodes
 
 
 def test_robot_bridge_holds_the_last_command_and_counts_stale_ticks(graph):
@@ -128,7 +128,7 @@ def test_robot_bridge_holds_the_last_command_and_counts_stale_ticks(graph):
     assert driver.sent == 1 and summary["commands"] == 1
     assert summary["returns"] == play_directly(lambda state: 1.0, 3)  # the one command, held
     assert summary["stale_command_ticks"] == summary["steps"] - 1  # only the first step had it fresh
-    assert summary["ticks"] == summary["steps"] + 2
+    assert summary["ticks"] == summary["steps"] + 4
 
 
 def test_robot_bridge_without_a_driver_gives_up_after_the_startup_timeout(graph):
@@ -149,3 +149,117 @@ def test_robot_bridge_refuses_bad_parameters(graph):
                        ({"split": "train"}, "parameter split")):
         with pytest.raises(ValueError, match=match):
             GymBridgeNode(context=graph.context, parameter_overrides=params(**bad))
+
+
+# ---- policy_node through a robot mapping ------------------------------------------------------
+
+MAPPING = "config/robot_cartpole.yaml"
+STATE = [0.01, 0.2, -0.03, 0.1]  # x, x_dot, theta, theta_dot
+
+
+def joint_state(node, state=STATE, age: float = 0.0, names=("cart", "pole")) -> JointState:
+    msg = JointState(name=list(names))
+    msg.position = [state[0], state[2]][: len(names)]
+    msg.velocity = [state[1], state[3]][: len(names)]
+    stamp = node.get_clock().now().nanoseconds - int(age * 1e9)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+    return msg
+
+
+class Robot:
+    """Publishes joint states and collects the commands (Float64 or TwistStamped) on cmd."""
+
+    def __init__(self, graph: Graph, msg_type=Float64) -> None:
+        self.node = graph.node("robot")
+        self.pub = self.node.create_publisher(JointState, "joint_states", COMMAND_QOS)
+        self.commands = []
+        self.node.create_subscription(msg_type, "cmd", self.commands.append, COMMAND_QOS)
+
+    def send(self, graph: Graph, **kwargs) -> None:
+        """Publish a joint state and wait for its command."""
+        count = len(self.commands)
+        self.pub.publish(joint_state(self.node, **kwargs))
+        assert graph.spin_until(lambda: len(self.commands) > count, 5)
+
+
+def policy_node(graph: Graph, **overrides):
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    return graph.add(PolicyNode(context=graph.context, parameter_overrides=params(
+        **{"mapping_file": MAPPING, "subscribe_model": False, **overrides})))
+
+
+def test_policy_serves_a_mapped_robot_stamps_its_answers_and_skips_what_lacks_a_joint(graph, tmp_path):
+    from geometry_msgs.msg import TwistStamped
+
+    from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+    from cq2l_ros.learners import Learner, make_config
+
+    mapping = tmp_path / "stamped.yaml"
+    mapping.write_text(open(MAPPING).read().replace("std_msgs/msg/Float64", "geometry_msgs/msg/TwistStamped")
+                       .replace("{data: -1.0}", "{twist.linear.x: -1.0}").replace("{data: 1.0}", "{twist.linear.x: 1.0}")
+                       .replace("safe: {data: 0.0}", "safe: {}"))
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    node = policy_node(graph, mapping_file=str(mapping), checkpoint=str(ckpt))
+    robot = Robot(graph, TwistStamped)
+    assert graph.spin_until(lambda: robot.pub.get_subscription_count() > 0 and node.count_subscribers("cmd") > 0)
+    reference = GreedyPolicy(Checkpoint.load(ckpt))
+    for state in ([0.01, 0.2, -0.03, 0.1], [0.5, -1.0, 0.1, 0.4], [-0.2, 0.0, 0.05, -0.3]):
+        robot.pub.publish(joint_state(robot.node, state, names=("cart",)))  # no pole: counted, skipped
+        assert graph.spin_until(lambda: node.inputs.skipped_total == len(robot.commands) + 1, 5)
+        sent = joint_state(robot.node, state)
+        robot.pub.publish(sent)
+        count = len(robot.commands)
+        assert graph.spin_until(lambda n=count: len(robot.commands) > n, 5)
+        answer = robot.commands[-1]
+        assert answer.header.stamp == sent.header.stamp  # the stamp of the observation it answers
+        assert answer.twist.linear.x == (1.0 if reference.act(np.array(state)) == 1 else -1.0)
+    assert node.commands == 3 and sum(node.safe.values()) == 0
+    assert node.inputs.skipped == {"joint_states position.pole": 3}
+
+
+def test_policy_sends_the_safe_command_when_stale_without_a_model_or_out_of_distribution(graph, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from cq2l_ros.learners import Learner, make_config
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    waiting = policy_node(graph)  # no model
+    robot = Robot(graph)
+    reports = []
+    robot.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: reports.extend(
+        {kv.key: kv.value for kv in s.values} for s in m.status if "policy" in s.name), 10)
+    assert graph.spin_until(lambda: waiting.count_subscribers("cmd") > 0 and robot.pub.get_subscription_count() > 0)
+    robot.send(graph)
+    assert robot.commands[-1].data == 0.0 and waiting.safe["no_model"] == 1
+    graph.executor.remove_node(waiting)
+    graph.nodes.remove(waiting)
+    waiting.destroy_node()
+
+    # A and B of this model differ by 0.29 on the greedy action's value at STATE.
+    node = policy_node(graph, checkpoint=str(ckpt), disagreement_threshold=0.2, diagnostics_period=0.1)
+    assert graph.spin_until(lambda: node.count_subscribers("cmd") > 0 and robot.pub.get_subscription_count() > 0)
+    robot.send(graph, age=1.0)  # max_age is 0.1 s
+    assert robot.commands[-1].data == 0.0 and node.safe["stale"] == 1
+    robot.send(graph)
+    assert robot.commands[-1].data == 0.0 and node.safe["disagreement"] == 1
+    assert node.disagreement_last == pytest.approx(0.2864, abs=1e-3)
+    node.disagreement_threshold = 0.3  # what a live parameter set does
+    robot.send(graph)
+    assert robot.commands[-1].data in (-1.0, 1.0) and node.commands == 1
+    assert node.safe == {"stale": 1, "no_model": 0, "disagreement": 1, "non_finite": 0}
+    assert graph.spin_until(lambda: reports and reports[-1].get("safe_disagreement") == "1", 5)
+    assert reports[-1]["safe_stale"] == "1" and float(reports[-1]["disagreement_last"]) == pytest.approx(0.2864, abs=1e-3)
+
+
+def test_policy_refuses_a_bad_mapping_or_a_model_of_another_shape_at_start(graph, tmp_path):
+    from cq2l_ros.learners import Learner, make_config
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(open(MAPPING).read().replace("position.pole", "positon.pole"))
+    with pytest.raises(ValueError, match=r"^parameter mapping_file: .*bad.yaml: observation.inputs\[0\].fields\[2\]"):
+        PolicyNode(context=graph.context, parameter_overrides=params(mapping_file=str(bad)))
+    acrobot = Learner(make_config("cq2l", env_id="Acrobot-v1")).checkpoint().save(tmp_path / "a.json")
+    with pytest.raises(ValueError, match="parameter checkpoint: .*6 inputs and 3 actions.*gives 4 and 2"):
+        PolicyNode(context=graph.context, parameter_overrides=params(mapping_file=MAPPING, checkpoint=str(acrobot)))

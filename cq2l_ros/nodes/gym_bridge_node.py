@@ -10,10 +10,11 @@ Two interfaces (parameter ``interface``):
   ``linear.x`` by ``command_type``), steps the task and publishes the state as
   ``sensor_msgs/msg/JointState`` on ``joint_states``, stamped by the node clock. The robot does
   not wait for anyone: a tick with no command newer than the last tick holds the last one and
-  counts as a stale-command tick. Each reset publishes the episode number (``std_msgs/msg/UInt32``,
-  latched) on ``episode``. The tick after a terminal state resets (it applies no command), so
-  the terminal state is published, as a robot's log would show it. Before the first command
-  the robot publishes its start state and waits, up to ``startup_timeout``.
+  counts as a stale-command tick. The state that ends an episode is published (as a robot's
+  log would show it); the next tick resets the task and publishes the episode number
+  (``std_msgs/msg/UInt32``, latched) on ``episode``, and the one after publishes the new start
+  state; neither applies a command. Before the first command the robot publishes its start
+  state at each tick and waits, up to ``startup_timeout``.
 
   ========== ===================================== ====================================
   task       joints (position, velocity)           command u (clipped to [-1, 1])
@@ -369,12 +370,11 @@ class GymBridgeNode(Node):
         self.command: float | None = None  # the newest command; None until one comes
         self.command_seq = self.applied_seq = 0  # commands received / the one the last tick applied
         self.state_stamp_ns: int | None = None  # stamp of the newest state published
-        self.reset_due = False
+        self.resetting: str | None = None  # after a terminal state: "reset", then "start"
         self.started = time.monotonic()
         self.state = "waiting"  # for a first command; then "running"
         self._reset()
         self.episode_pub.publish(UInt32(data=0))
-        self._publish_joints()
         self.create_timer(1.0 / self.rate, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
         self.get_logger().info(f"robot: {self.episodes} episodes of {self.env_id} at {self.rate:g} Hz; "
@@ -417,12 +417,16 @@ class GymBridgeNode(Node):
             return
         self.state = "running"
         self.ticks += 1
-        if self.reset_due:  # the previous tick ended an episode: this one resets the task
-            self.reset_due = False
+        if self.resetting is not None:  # two ticks after an episode: reset, then the start state
+            # A tick apart, so a log orders the episode change between the two episodes' states.
             self.applied_seq = self.command_seq  # what came meanwhile answered the terminal state
-            self._reset()
-            self.episode_pub.publish(UInt32(data=self.episode))
-            self._publish_joints()
+            if self.resetting == "reset":
+                self._reset()
+                self.episode_pub.publish(UInt32(data=self.episode))
+                self.resetting = "start"
+            else:
+                self._publish_joints()
+                self.resetting = None
             return
         if self.command_seq == self.applied_seq:
             self.stale += 1
@@ -442,7 +446,7 @@ class GymBridgeNode(Node):
             if self.episode >= self.episodes:
                 self.finish()
                 return
-            self.reset_due = True
+            self.resetting = "reset"
 
     # ---- summary -------------------------------------------------------------------------
 

@@ -7,6 +7,22 @@ checkpoint JSON, transient_local); publishes ``action`` (Int32) and ``q_values``
 observation whose Q-values are not finite (a model that overflows) gets no answer either,
 counted as ``nonfinite_q``; an unexpected exception in a callback is counted and logged,
 never the end of the node.
+
+With a robot mapping (``mapping_file``, see ``cq2l_ros.robot.mapping``) the node talks the
+robot's own messages instead: it subscribes the mapping's observation topics (typed, best
+effort, synchronised by approximate time when there are several), builds the observation with
+the mapping and publishes the greedy action's command on the mapping's command topic, stamped
+with the observation's stamp when the command type has a header (``q_values`` as before; no
+``observation`` / ``action``). A message lacking a mapped joint or field is counted
+(``skipped``) and gets no answer. Every other observation gets a command: the mapping's safe
+command, counted per reason in ``/diagnostics`` (``safe_<reason>``), when
+
+- ``stale``: it is older than the mapping's ``max_age`` by the node clock;
+- ``no_model``: no model has come yet;
+- ``disagreement``: the networks of the model (A and B) disagree on the greedy action's value
+  by more than ``disagreement_threshold`` (an out-of-distribution sign; the spread is
+  published as ``disagreement_last`` / ``disagreement_max``);
+- ``non_finite``: a value is NaN or infinite, or the Q-values overflow.
 """
 
 from __future__ import annotations
@@ -39,9 +55,12 @@ from cq2l_ros.nodes.common import (
     diagnostic_array,
     run,
 )
+from cq2l_ros.nodes.robot_io import MappedCommand, MappedInputs, MemberValues, disagreement, mapping_path, now_ns
 from cq2l_ros.quantum.density import NoiseError, parse_noise
 
 REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
+#: Why a mapped observation got the safe command (see the module docstring).
+SAFE_REASONS = ("stale", "no_model", "disagreement", "non_finite")
 #: Q-values beyond this are infinite on the wire (Float32MultiArray).
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
@@ -68,6 +87,22 @@ class PolicyNode(Node):
                         "observation history: 0 keeps all (every observation answered, in order), "
                         "N > 0 keeps the newest N", minimum=0)
         io_qos = OBSERVATION_QOS if depth == 0 else QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.mapping_file = declare(self, "mapping_file", "", "robot mapping YAML (a bare name is also looked "
+                                    "up in the package's config folder): typed observation topics in, the action's "
+                                    "command out, safe command ('' = observation / action)")
+        self.disagreement_threshold = declare(
+            self, "disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
+            "the greedy action differ by more than this (inf = never)")
+        if not self.disagreement_threshold >= 0:  # NaN fails too
+            raise ValueError(f"parameter disagreement_threshold: must be >= 0, got {self.disagreement_threshold!r}")
+        self.mapping = None
+        if self.mapping_file:
+            from cq2l_ros.robot.mapping import MappingError, RobotMapping
+
+            try:
+                self.mapping = RobotMapping.from_yaml(mapping_path(self.mapping_file))
+            except MappingError as err:
+                raise ValueError(f"parameter mapping_file: {err}") from None
         self.rng = np.random.default_rng(seed)
         self.parser = VectorParser()
         self.policy: GreedyPolicy | None = None
@@ -79,6 +114,10 @@ class PolicyNode(Node):
         self.busy_seconds = 0.0
         self.nonfinite_q = 0  # observations left unanswered: the model's Q-values overflow
         self.callback_errors = 0
+        self.member_values: MemberValues | None = None
+        self.safe = dict.fromkeys(SAFE_REASONS, 0)
+        self.commands = 0  # mapped observations answered with the greedy action's command
+        self.disagreement_last = self.disagreement_max = 0.0
 
         self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, ANSWER_QOS)
         self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, ANSWER_QOS)
@@ -86,8 +125,13 @@ class PolicyNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         # Raw subscription: the CDR bytes go through the package's strict parser, so any
         # malformed message is one counted rejection, never an exception in the executor.
-        self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self._guarded(self.on_observation), io_qos,
-                                 raw=True)
+        if self.mapping is None:
+            self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self._guarded(self.on_observation), io_qos,
+                                     raw=True)
+        else:
+            self.command = MappedCommand(self, self.mapping)
+            self.inputs = MappedInputs(self, self.mapping, self._guarded(self.on_mapped_observation),
+                                       warn_period=self.warn_period)
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self._guarded(self.on_model), MODEL_QOS)
         if self.checkpoint_path:
@@ -119,6 +163,11 @@ class PolicyNode(Node):
 
     def _install(self, checkpoint: Checkpoint, source: str) -> None:
         policy = GreedyPolicy(checkpoint)
+        mapping = self.mapping
+        if mapping is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
+            raise CheckpointError(f"{source}: the model takes {policy.obs_dim} inputs and {policy.n_actions} actions, "
+                                  f"the mapping {mapping.path} gives {mapping.obs_dim} and {mapping.n_actions}")
+        self.member_values = MemberValues(policy) if mapping is not None else None
         self.policy = policy  # one assignment: the next observation sees the whole new model
         self.models_loaded += 1
         self.model_info = {
@@ -205,6 +254,53 @@ class PolicyNode(Node):
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
 
+    def on_mapped_observation(self, obs: np.ndarray, stamp_ns: int) -> None:
+        """Answer a robot observation with the greedy action's command, or the safe command."""
+        start = time.perf_counter()
+        mapping, values_of = self.mapping, self.member_values
+        age = (now_ns(self) - stamp_ns) * 1e-9
+        if mapping.max_age is not None and age > mapping.max_age:
+            self._answer_safe("stale", stamp_ns, f"observation {age:.3f}s old, max_age {mapping.max_age:g}s")
+            return
+        if values_of is None:
+            self._answer_safe("no_model", stamp_ns, "no model yet")
+            return
+        if not np.all(np.isfinite(obs)):
+            self._answer_safe("non_finite", stamp_ns, f"observation {obs.tolist()} is not finite")
+            return
+        values = values_of(obs, self.shots, self.rng, self.noise)
+        q = values.mean(axis=0)
+        if not all(-FLOAT32_MAX <= v <= FLOAT32_MAX for v in q.tolist()):
+            self.nonfinite_q += 1
+            self._answer_safe("non_finite", stamp_ns, f"Q-values {q.tolist()} are not finite in float32")
+            return
+        action, spread = disagreement(values)
+        self.disagreement_last, self.disagreement_max = spread, max(self.disagreement_max, spread)
+        try:
+            if spread > self.disagreement_threshold:
+                self._answer_safe("disagreement", stamp_ns, f"the networks differ by {spread:.4g} on the greedy "
+                                  f"action's value (threshold {self.disagreement_threshold:g})")
+            else:
+                self.command.publish(action, stamp_ns)
+                self.commands += 1
+            if self.publish_q_values:
+                self.q_pub.publish(serialize_vector_cdr(q, "action"))
+        except RCLError as err:
+            self.publish_failures += 1
+            self.get_logger().warning(f"answer not published: {err}", throttle_duration_sec=self.warn_period)
+            return
+        self.answered += 1
+        self.busy_seconds += time.perf_counter() - start
+
+    def _answer_safe(self, reason: str, stamp_ns: int, detail: str) -> None:
+        self.safe[reason] += 1
+        self.get_logger().warning(f"safe command ({reason}): {detail}", throttle_duration_sec=self.warn_period)
+        try:
+            self.command.publish(None, stamp_ns)
+        except RCLError as err:
+            self.publish_failures += 1
+            self.get_logger().warning(f"safe command not published: {err}", throttle_duration_sec=self.warn_period)
+
     def publish_diagnostics(self) -> None:
         """Counters and the model in use."""
         values = {"answered": self.answered, "publish_failures": self.publish_failures,
@@ -214,6 +310,12 @@ class PolicyNode(Node):
                   "mean_answer_us": 1e6 * self.busy_seconds / max(1, self.answered)}
         values.update({f"rejected_{k}": v for k, v in self.rejected.items()})
         values.update({f"model_{k}": v for k, v in self.model_info.items()})
+        if self.mapping is not None:
+            values.update({"commands": self.commands, "skipped": self.inputs.skipped_total,
+                           "disagreement_last": self.disagreement_last, "disagreement_max": self.disagreement_max,
+                           "disagreement_threshold": self.disagreement_threshold})
+            values.update({f"safe_{k}": v for k, v in self.safe.items()})
+            values.update({f"skipped {k}": v for k, v in self.inputs.skipped.items()})
         level = DiagnosticStatus.OK if self.policy is not None else DiagnosticStatus.WARN
         message = "serving" if self.policy is not None else "no model yet"
         self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: policy", values, level, message))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from cq2l_ros.checkpoint import GreedyPolicy
 from cq2l_ros.qfunctions import QuantumEnsemble, QuantumQ
 from cq2l_ros.quantum.density import NoiseModel, noisy_q_values
+from cq2l_ros.resources import config_dir
+from cq2l_ros.robot.mapping import RobotMapping, SkipMessage, fill_message
+from cq2l_ros.robot.mapping import stamp_ns as stamp_of
+from cq2l_ros.robot.sync import ApproximateTimeSynchronizer
 
 #: Observations from a robot: best effort, so the subscription matches a sensor driver that
 #: publishes best effort (the sensor-data convention) as well as a reliable one; a control
@@ -60,17 +65,24 @@ def message_type(name: str) -> type:
         raise ValueError(f"message type {name!r} is not installed ({type(err).__name__}: {err})") from None
 
 
+def mapping_path(name: str) -> Path:
+    """``name`` as given if it exists, else a bare file name in the package's config folder
+    (``robot_cartpole.yaml`` works from any working folder); the path as given otherwise.
+    """
+    path = Path(name)
+    if not path.exists() and path.name == name:
+        try:
+            shipped = config_dir() / name
+        except FileNotFoundError:
+            return path
+        if shipped.exists():
+            return shipped
+    return path
+
+
 def has_header(msg_type: type) -> bool:
     """Whether messages of ``msg_type`` carry a ``std_msgs/Header``."""
     return "header" in getattr(msg_type, "_fields_and_field_types", {})
-
-
-def stamp_of(msg: Any) -> int | None:
-    """Header stamp of ``msg`` in nanoseconds, or None for a type without a header."""
-    header = getattr(msg, "header", None)
-    if header is None:
-        return None
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 def set_stamp(msg: Any, stamp_ns: int) -> None:
@@ -89,29 +101,32 @@ class MappedInputs:
     """Subscriptions to a mapping's observation topics, turned into observation vectors.
 
     ``on_observation(obs, stamp_ns)`` gets each observation: one per message with a single
-    input, one per synchronised set with several. ``stamp_ns`` is the newest header stamp of
-    the set (the age of an observation is the age of its freshest part... and its oldest part
-    is within the sync slop of it), or the receive time by the node clock when no input type
-    has a header. ``skipped`` counts messages (or sets) the mapping could not use, by reason.
+    input, one per synchronised set with several (on header stamps when every input has a
+    header, else on arrival times by the node clock, as ``RobotMapping.sync_on_headers`` says).
+    ``stamp_ns`` is the oldest header stamp of the set (an observation is as old as its oldest
+    part), or the arrival time when no input has a header. ``skipped`` counts the messages (or
+    sets) the mapping could not use, by the topic and field that was missing.
+
+    A single input is read with depth 1: a controller answers the newest sample, never a
+    backlog; several keep ``sync.queue_size`` each for the synchroniser.
     """
 
-    def __init__(self, node: Node, mapping: Any, on_observation: Callable[[np.ndarray, int], None],
-                 qos: QoSProfile = SENSOR_QOS, warn_period: float = 5.0) -> None:
-        from cq2l_ros.robot.mapping import SkipMessage
-        from cq2l_ros.robot.sync import ApproximateTimeSynchronizer
-
-        self._skip_error = SkipMessage
+    def __init__(self, node: Node, mapping: RobotMapping, on_observation: Callable[[np.ndarray, int], None],
+                 warn_period: float = 5.0) -> None:
         self.node, self.mapping, self.on_observation = node, mapping, on_observation
         self.warn_period = warn_period
         self.skipped: dict[str, int] = {}
         self.received = 0
         topics = [spec.topic for spec in mapping.inputs]
         self.sync = None
+        depth = 1
         if len(topics) > 1:
             self.sync = ApproximateTimeSynchronizer(topics, mapping.sync.queue_size, mapping.sync.slop)
+            depth = mapping.sync.queue_size
+        self.on_headers = mapping.sync_on_headers
+        qos = QoSProfile(depth=depth, reliability=SENSOR_QOS.reliability)
         for spec in mapping.inputs:
-            msg_type = message_type(spec.type_name)
-            node.create_subscription(msg_type, spec.topic, self._callback(spec.topic), qos)
+            node.create_subscription(message_type(spec.type_name), spec.topic, self._callback(spec.topic), qos)
 
     def _callback(self, topic: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
@@ -119,7 +134,7 @@ class MappedInputs:
             if self.sync is None:
                 self._observe({topic: msg})
                 return
-            stamp = stamp_of(msg)
+            stamp = stamp_of(msg) if self.on_headers else None
             matched = self.sync.add(topic, stamp if stamp is not None else now_ns(self.node), msg)
             if matched is not None:
                 self._observe(matched)
@@ -129,13 +144,13 @@ class MappedInputs:
     def _observe(self, messages: dict[str, Any]) -> None:
         try:
             obs = self.mapping.observation(messages)
-        except self._skip_error as err:
-            reason = str(err) or "unusable message"
-            self.skipped[reason] = self.skipped.get(reason, 0) + 1
-            self.node.get_logger().warning(f"observation skipped: {reason}", throttle_duration_sec=self.warn_period)
+        except SkipMessage as err:
+            key = " ".join(err.key) if err.key else err.reason
+            self.skipped[key] = self.skipped.get(key, 0) + 1
+            self.node.get_logger().warning(f"message skipped: {err.reason}", throttle_duration_sec=self.warn_period)
             return
         stamps = [s for s in map(stamp_of, messages.values()) if s is not None]
-        self.on_observation(obs, max(stamps) if stamps else now_ns(self.node))
+        self.on_observation(obs, min(stamps) if stamps else now_ns(self.node))
 
     @property
     def skipped_total(self) -> int:
@@ -146,9 +161,7 @@ class MappedInputs:
 class MappedCommand:
     """The mapping's command publisher: ``publish(index, stamp_ns)``, ``publish_safe(stamp_ns)``."""
 
-    def __init__(self, node: Node, mapping: Any, qos: QoSProfile = COMMAND_QOS) -> None:
-        from cq2l_ros.robot.mapping import fill_message
-
+    def __init__(self, node: Node, mapping: RobotMapping, qos: QoSProfile = COMMAND_QOS) -> None:
         spec = mapping.command
         msg_type = message_type(spec.type_name)
         self.node = node
