@@ -401,7 +401,10 @@ class RobotMapping:
         if spec.get("episode") is not None:
             episode = _section(spec["episode"], "episode", ("topic", "type"), ("topic", "type"))
             type_name = normalise_type(episode["type"], "episode.type", typestore)
-            resolve_field(type_name, "data", "episode.type", typestore)  # needs a numeric data field
+            data = resolve_field(type_name, "data", "episode.type", typestore)
+            if data.base not in NUMERIC:
+                raise MappingError(f"episode.type: type mismatch: the data of {type_name} must be a number (e.g. "
+                                   "std_msgs/msg/UInt32)")
             self.episode = TopicSpec(_topic(episode["topic"], "episode.topic"), type_name)
 
     def _input(self, item: Any, key: str, typestore: Any) -> ObservationInput:
