@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from rosutil import Graph
-from std_msgs.msg import Float32MultiArray, String
+from std_msgs.msg import Float32MultiArray, Int32, String
 from test_bags import make_transitions
 
 from cq2l_ros.data.bags import iter_bag_messages, write_bag
@@ -175,3 +175,34 @@ def test_trainer_publish_every_and_the_gate_are_live(graph, tmp_path):
     assert client.set(gate_criterion="td").successful and trainer.gate.criterion == "td"
     assert client.set(gate_tolerance=0.25).successful and trainer.gate.tolerance == 0.25
     assert client.set(deploy_gate=False).successful and trainer.gate is None
+
+
+# ---- gym_bridge_node -----------------------------------------------------------------------------
+
+
+def test_bridge_epsilon_is_live_and_its_pairing_bounds_are_read_only(graph):
+    from cq2l_ros.data.codec import decode_message
+    from cq2l_ros.nodes.common import IO_QOS
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    policy = graph.node("always_zero")  # a policy that always answers action 0
+    answer = policy.create_publisher(Int32, "action", IO_QOS)
+    policy.create_subscription(Float32MultiArray, "observation", lambda _m: answer.publish(Int32(data=0)), IO_QOS)
+    actions = []
+    policy.create_subscription(Float32MultiArray, "cq2l/transitions",
+                               lambda raw: actions.extend(decode_message(raw, 4)[:, 4].astype(int)), TRANSITIONS_QOS,
+                               raw=True)
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        mode="epsilon", epsilon=0.0, episodes=100)))
+    client = ParamClient(graph, "gym_bridge_node")
+    assert graph.spin_until(lambda: len(actions) >= 20)
+    assert set(actions) == {0}  # epsilon 0: the policy's action every time
+    for name, value in (("timeout", 5.0), ("grace", 0.01), ("mode", "greedy")):
+        refused = client.set(**{name: value})
+        assert not refused.successful and "read-only" in refused.reason, name
+    refused = client.set(epsilon=1.5)
+    assert not refused.successful and bridge.epsilon == 0.0
+    assert client.set(epsilon=1.0).successful
+    start = len(actions)
+    assert graph.spin_until(lambda: len(actions) >= start + 40)
+    assert 1 in actions[start + 20:]  # random now: all 20 zero has probability 2**-20
