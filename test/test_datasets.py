@@ -14,6 +14,16 @@ from cq2l_ros.cli import main
 from cq2l_ros.data.bags import iter_bag_messages, read_bag
 
 
+@pytest.fixture
+def small_agent(monkeypatch):
+    """The behaviour DQN with an 8-8 network: the collection logic at a test's cost."""
+    from cq2l_ros import behavior
+
+    full = behavior.behavior_learner_config
+    monkeypatch.setattr(behavior, "behavior_learner_config", lambda env_id, seed=0: replace(
+        full(env_id, seed), mlp_hidden=(8, 8)))
+
+
 def _bag_times(path) -> list[int]:
     return [stamp for stamp, _ in iter_bag_messages(path)]
 
@@ -98,7 +108,7 @@ def test_ensure_dataset_collects_once_with_provenance(tmp_path):
     assert ensure_dataset(spec, tmp_path) == path and path.stat().st_mtime_ns == stamp  # not collected again
 
 
-def test_expert_replays_the_best_snapshot_of_its_source_agent(tmp_path):
+def test_expert_replays_the_best_snapshot_of_its_source_agent(tmp_path, small_agent):
     spec = replace(find_spec("cartpole/expert"), steps=300)
     path = ensure_dataset(spec, tmp_path)
     source = tmp_path / "cartpole" / "dqn-s1"
@@ -123,3 +133,13 @@ def test_an_interrupted_collection_leaves_nothing_and_is_redone(tmp_path):
     assert not spec.path(tmp_path).exists()
     assert list(tmp_path.rglob("*")) in ([], [tmp_path / "cartpole"])  # no partial bag left behind
     assert len(read_bag(ensure_dataset(spec, tmp_path)).transitions) == 3000
+
+
+def test_collect_saves_the_behaviour_agent_that_an_expert_replays(tmp_path, capsys, small_agent):
+    agent = tmp_path / "agent.json"
+    assert main(["collect", "--policy", "dqn", "--steps", "300", "--seed", "4", "--out", str(tmp_path / "dqn"),
+                 "--save-agent", str(agent), "--quiet"]) == 0
+    assert main(["collect", "--policy", "checkpoint", "--checkpoint", str(agent), "--epsilon", "0.05", "--steps",
+                 "200", "--seed", "5", "--out", str(tmp_path / "expert"), "--quiet", "--json"]) == 0
+    meta = read_bag(tmp_path / "expert").metadata
+    assert meta["behavior"] == "checkpoint" and meta["epsilon"] == 0.05 and meta["behavior_seed"] == 5
