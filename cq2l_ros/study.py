@@ -54,6 +54,9 @@ CANDIDATES = 5
 #: Validation episodes per curve point (the oracle rule reads these).
 EVAL_EPISODES = 10
 EVAL_POINTS = 20
+#: Bootstrap resamples of each summary CI (rliable's default), and of each curve point's band.
+BOOTSTRAP_REPS = 2000
+CURVE_REPS = 200
 
 #: Selection rules: the offline criteria, the oracle and no selection at all.
 RULES = ("fqe", "td", "oracle", "default")
@@ -604,7 +607,7 @@ CRITERION_COLUMNS = ("env_id", "dataset", "learner", "config", "seed", "updates"
 CORRELATION_COLUMNS = ("env_id", "dataset", "learner", "criterion", "candidates", "spearman")
 
 
-def collect_rows(workdir: Path, parts: Sequence[str]) -> dict[str, list[dict]]:
+def collect_rows(workdir: Path, parts: Sequence[str], reps: int = BOOTSTRAP_REPS) -> dict[str, list[dict]]:
     """Every CSV's rows from the finished ``parts``."""
     from cq2l_ros.selection import spearman
 
@@ -639,15 +642,16 @@ def collect_rows(workdir: Path, parts: Sequence[str]) -> dict[str, list[dict]]:
                 correlation.append({**key, "learner": learner or "all", "criterion": crit,
                                     "candidates": len(pairs), "spearman": rho})
     return {"runs": runs, "selections": selections, "criterion": criterion, "correlation": correlation,
-            "summary": summarise(selections, criterion)}
+            "summary": summarise(selections, criterion, reps)}
 
 
-def summarise(selections: Sequence[dict], criterion: Sequence[dict]) -> list[dict]:
+def summarise(selections: Sequence[dict], criterion: Sequence[dict], reps: int = BOOTSTRAP_REPS) -> list[dict]:
     """Per environment, dataset, learner and rule: IQM of the seeds' test returns with its 95%
     stratified-bootstrap CI, mean, fraction of seeds solved; beside it the IQM of the best
     candidate of each seed in hindsight (by test return) and the regret of the rule.
     """
     import numpy as np
+    from rliable import metrics
 
     from cq2l_ros.protocol import fraction_solved, interval_estimates
 
@@ -664,9 +668,9 @@ def summarise(selections: Sequence[dict], criterion: Sequence[dict]) -> list[dic
     for (env_id, dataset, learner, rule), values in sorted(groups.items(), key=lambda kv: (
             kv[0][0], kv[0][1], kv[0][2], RULES.index(kv[0][3]))):
         scores = np.asarray(values, dtype=float)
-        est = interval_estimates(scores)
+        est = interval_estimates(scores, reps=reps)
         best = np.asarray(list(hindsight[(env_id, dataset, learner)].values()), dtype=float)
-        best_iqm = interval_estimates(best, reps=200)["iqm"] if best.size else float("nan")
+        best_iqm = float(metrics.aggregate_iqm(best[:, None])) if best.size else float("nan")
         rows.append({"env_id": env_id, "dataset": dataset, "learner": learner, "rule": rule, "seeds": len(values),
                      **est, "mean": float(scores.mean()), "solved_fraction": fraction_solved(scores, env_id),
                      "hindsight_iqm": best_iqm, "regret": best_iqm - est["iqm"],
@@ -675,10 +679,12 @@ def summarise(selections: Sequence[dict], criterion: Sequence[dict]) -> list[dic
 
 
 def write_results(workdir: Path, out: Path, parts: Sequence[str] | None = None, figures: bool = True,
-                  log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Write every CSV, the figures and the README under ``out`` from the finished parts."""
+                  log: Callable[[str], None] = print, reps: int = BOOTSTRAP_REPS) -> dict[str, Any]:
+    """Write every CSV, the figures and the README under ``out`` from the finished parts
+    (``reps`` bootstrap resamples per CI).
+    """
     parts = list(parts) if parts is not None else finished_parts(workdir)
-    rows = collect_rows(workdir, parts)
+    rows = collect_rows(workdir, parts, reps)
     out.mkdir(parents=True, exist_ok=True)
     _write_csv(out / "runs.csv", rows["runs"], RUN_COLUMNS)
     _write_csv(out / "selections.csv", rows["selections"], SELECTION_COLUMNS)
@@ -750,7 +756,7 @@ def plot_results(workdir: Path, out: Path, rows: dict[str, list[dict]]) -> list[
                 continue
             steps = sorted(set.intersection(*(set(c) for c in curves)))
             values = np.array([[c[s] for s in steps] for c in curves])
-            est = [interval_estimates(values[:, j], reps=300) for j in range(len(steps))]
+            est = [interval_estimates(values[:, j], reps=CURVE_REPS) for j in range(len(steps))]
             ax.plot(steps, [e["iqm"] for e in est], label=learner, color=colours[learner])
             ax.fill_between(steps, [e["ci_low"] for e in est], [e["ci_high"] for e in est], alpha=0.2,
                             color=colours[learner])

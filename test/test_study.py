@@ -1,0 +1,148 @@
+"""cq2l reproduce (cq2l_ros.study): tuning and selection never read test episodes, the study
+resumes, and the smoke run writes every result file.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cq2l_ros import protocol, selection, study
+from cq2l_ros.data.bags import write_bag
+from cq2l_ros.data.dataset import Transitions
+
+
+def _bag(path: Path, episodes: int = 20, length: int = 10) -> str:
+    """A tiny synthetic CartPole-v0 bag: random observations and actions, reward 1 per step."""
+    rng = np.random.default_rng(0)
+    n = episodes * length
+    obs = rng.normal(0, 0.05, size=(n, 4))
+    next_obs = obs + rng.normal(0, 0.01, size=(n, 4))
+    terminated = np.zeros(n, dtype=bool)
+    terminated[length - 1::length] = True
+    data = Transitions(obs, rng.integers(0, 2, n), np.ones(n), next_obs, terminated, np.zeros(n, dtype=bool))
+    write_bag(path, data, "mcap", {"env_id": "CartPole-v0"})
+    return str(path)
+
+
+def _tiny_plan(bag: str) -> study.StudyPlan:
+    plan = study.quick_plan(bag)
+    env = replace(plan.envs[0], steps=40)
+    return replace(plan, envs=(env,), seeds=(0, 1), eval_episodes=1, eval_points=2, candidates=2, test_episodes=2)
+
+
+def _guard_test_split(monkeypatch: pytest.MonkeyPatch, asked: list[str]) -> None:
+    """Make every request for test-split seeds raise; record the splits asked for in ``asked``."""
+    real = protocol.episode_seeds
+
+    def guarded(split: str, run_seed: int, episodes: int) -> list[int]:
+        asked.append(split)
+        if split == protocol.TEST:
+            raise AssertionError("a tuning or selection code path read test episodes")
+        return real(split, run_seed, episodes)
+
+    monkeypatch.setattr(protocol, "episode_seeds", guarded)
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory: pytest.TempPathFactory):
+    """One tiny part tuned and chosen with test episodes forbidden: (plan, workdir, records,
+    choices, splits asked for).
+    """
+    root = tmp_path_factory.mktemp("study")
+    plan = _tiny_plan(_bag(root / "bag"))
+    part = plan.parts()[0]
+    asked: list[str] = []
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        _guard_test_split(monkeypatch, asked)
+        # FQE's budget is the study's own business; a few backups keep this test fast.
+        monkeypatch.setattr(selection, "FQEConfig", partial(selection.FQEConfig, iterations=10))
+        runs = study.part_runs(plan, part, part.dataset.bag)
+        records = study.tune(runs, root / "work", jobs=1, log=lambda _m: None)
+        configs = {lp.name: [study.config_label(c) for c in lp.configs] for lp in plan.learners}
+        choices = study.choose(records, configs)
+        asked_while_choosing = list(asked)
+        # The guard is live: the test phase, which must read test episodes, trips it.
+        with pytest.raises(AssertionError, match="read test episodes"):
+            study.test_returns(records, "CartPole-v0", 2, root / "t.json", jobs=1, log=lambda _m: None)
+    return plan, root / "work", records, choices, asked_while_choosing
+
+
+def test_tuning_and_selection_never_read_test_episodes(tuned) -> None:
+    plan, _, records, choices, asked = tuned
+    assert asked and set(asked) == {protocol.VALIDATION}
+    # Every rule chose, for every learner and seed, one of that learner's own candidates.
+    assert {(c["learner"], c["seed"], c["rule"]) for c in choices} == {
+        (lp.name, s, r) for lp in plan.learners for s in plan.seeds for r in study.RULES}
+    own = {(r["learner"], r["seed"], c["path"]) for r in records for c in r["candidates"]}
+    assert all((c["learner"], c["seed"], c["path"]) in own for c in choices)
+
+
+def test_choose_picks_by_each_rule() -> None:
+    def record(config: str, cands: list[tuple[int, float, float, float]]) -> dict:
+        return {"learner": "cq2l", "seed": 0, "config": config,
+                "candidates": [{"updates": u, "path": f"{config}/{u}", "fqe": f, "td": t, "validation_return": v}
+                               for u, f, t, v in cands]}
+
+    records = [record("a", [(10, 5.0, -1.0, 100.0), (20, 1.0, -0.5, 20.0)]),
+               record("b", [(10, 9.0, -2.0, 10.0), (20, float("nan"), -0.1, 50.0)])]
+    chosen = {c["rule"]: c["path"] for c in study.choose(records, {"cq2l": ["a", "b"]})}
+    assert chosen == {"fqe": "b/10", "td": "b/20", "oracle": "a/10", "default": "a/20"}
+
+
+def test_evaluate_batched_matches_one_episode_at_a_time() -> None:
+    from cq2l_ros.evaluation import evaluate_policy
+
+    weights = np.array([[0.0, 0.0], [0.0, 0.0], [-1.0, 1.0], [-1.0, 1.0]])
+
+    def q_values(obs: np.ndarray) -> np.ndarray:
+        return np.atleast_2d(obs) @ weights
+
+    batched = study.evaluate_batched(q_values, "CartPole-v0", protocol.VALIDATION, 3, 4)
+    single = evaluate_policy(lambda o: int(np.argmax(q_values(o)[0])), "CartPole-v0", 4, 3, protocol.VALIDATION)
+    assert batched == single.returns
+
+
+def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: Path) -> None:
+    plan, work, records, choices, _ = tuned
+    part, out = plan.parts()[0], tmp_path / "results"
+    stamps = {p: p.stat().st_mtime_ns for p in work.glob("runs/**/run.json")}
+    manifest = study.run_part(plan, part, work, jobs=1, log=lambda _m: None)
+    # Resumed: every run.json reused, and the choices are the ones made without test episodes.
+    assert {p: p.stat().st_mtime_ns for p in work.glob("runs/**/run.json")} == stamps
+    assert json.loads((work / "parts" / part.name / "choices.json").read_text()) == choices
+    assert manifest["runs"] == len(records) == 2 * 2 * 2 and manifest["complete"]
+    study.write_results(work, out, figures=False, log=lambda _m: None, reps=50)
+    with (out / "summary.csv").open() as handle:
+        summary = list(csv.DictReader(handle))
+    assert {(r["learner"], r["rule"]) for r in summary} == {(lp.name, r) for lp in plan.learners for r in study.RULES}
+    assert all(float(r["ci_low"]) <= float(r["iqm"]) <= float(r["ci_high"]) for r in summary)
+    with (out / "runs.csv").open() as handle:
+        runs = list(csv.DictReader(handle))
+    assert len(runs) == manifest["runs"] and all(r["fqe_test_return"] for r in runs)
+    with (out / "criterion.csv").open() as handle:
+        assert len(list(csv.DictReader(handle))) == sum(len(r["candidates"]) for r in records)
+    readme = (out / "README.md").read_text()
+    assert "| cq2l |" in readme and "184.0" in readme  # the paper's number beside ours
+    tests = json.loads((work / "parts" / part.name / "test_returns.json").read_text())
+    study.run_part(plan, part, work, jobs=1, log=lambda _m: None)
+    assert json.loads((work / "parts" / part.name / "test_returns.json").read_text()) == tests
+
+
+def test_every_learner_gets_the_same_budget() -> None:
+    sizes = {lp.name: len(lp.configs) for lp in study.LEARNERS}
+    assert len(set(sizes.values())) == 1, sizes
+    assert len(study.SEEDS) >= 10 and study.TEST_EPISODES == 100
+
+
+def test_select_parts_by_environment_or_name() -> None:
+    plan = _tiny_plan("unused")
+    assert [p.name for p in study.select_parts(plan, ["cartpole"])] == ["cartpole/quick"]
+    with pytest.raises(ValueError, match="unknown part"):
+        study.select_parts(plan, ["acrobot"])
