@@ -222,6 +222,26 @@ def test_two_inputs_synchronised_on_header_stamps(tmp_path):
     assert len(transitions) == 19
 
 
+def test_unstamped_headers_synchronise_on_bag_times(tmp_path):
+    mapping = copy.deepcopy(MAPPING)
+    del mapping["episode"], mapping["done"]
+    mapping["observation"]["inputs"].append({"topic": "imu", "type": "sensor_msgs/msg/Imu", "fields": ["linear_acceleration.x"]})
+    mapping["observation"]["sync"] = {"slop": 0.005}
+    with TypedBagWriter(tmp_path / "unstamped", "mcap") as writer:
+        for topic, type_name in (("joint_states", "sensor_msgs/msg/JointState"), ("imu", "sensor_msgs/msg/Imu"),
+                                 ("cmd", "std_msgs/msg/Float64")):
+            writer.add_topic(topic, type_name)
+        for k in range(20, 30):
+            t = T0 + k * 20 * MS
+            writer.write("joint_states", t, joint_state(k, 0))  # a driver that never sets the stamp
+            writer.write("imu", t + 2 * MS, new_message("sensor_msgs/msg/Imu", {"linear_acceleration.x": float(k)}))
+            writer.write("cmd", t + 5 * MS, new_message("std_msgs/msg/Float64", {"data": -1.0}))
+            writer.write("imu", t + 12 * MS, new_message("sensor_msgs/msg/Imu", {"linear_acceleration.x": -1.0}))
+    transitions, summary = read_robot_bag(tmp_path / "unstamped", RobotMapping.from_dict(mapping))
+    assert summary.observations == 10 and len(transitions) == 9 and summary.unsynchronised == 10
+    assert transitions.obs[:, 4].tolist() == [float(k) for k in range(20, 29)]
+
+
 def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_path, capsys):
     from cq2l_ros.robot.cli import add_parser
 
@@ -243,6 +263,12 @@ def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_pa
     assert meta["mapping"] == MAPPING and meta["mapping_file"] == str(mapping_file)
     assert meta["source_bag"] == str(robot_bag) and meta["robot_summary"]["transitions"] == 54
     assert meta["episodes"] == 3 and meta["collection_start_ns"] > T0
+    preset_out = tmp_path / "preset"
+    args = parser.parse_args(["robot-transitions", str(robot_bag), "--mapping", str(mapping_file), "-o", str(preset_out),
+                              "--env", "CartPole-v0", "--storage", "sqlite3"])
+    assert args.func(args) == 0
+    preset_meta = read_bag(preset_out).metadata
+    assert preset_meta["env_id"] == "CartPole-v0" and preset_meta["task"]["name"] == "CartPole-v0"
     from cq2l_ros.cli import CliError
 
     args = parser.parse_args(["robot-transitions", str(robot_bag), "--mapping", str(tmp_path / "none.yaml"),

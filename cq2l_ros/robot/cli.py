@@ -62,6 +62,8 @@ def cmd_robot_transitions(args: argparse.Namespace) -> int:
         if not len(transitions):
             raise CliError(f"{args.bag}: no transitions: {summary.line()}")
         meta = robot_bag_metadata(mapping, summary, transitions, str(args.bag), task)
+        if args.env:
+            meta["env_id"] = args.env  # the robot is that gym task (e.g. the bridge's robot mode)
         write_bag(out, transitions, args.storage, meta, args.rows_per_message, summary.times_ns)
     except (MappingError, BagError, TaskError) as err:
         raise CliError(str(err)) from None

@@ -39,7 +39,8 @@ order into the observation ``x0, x1, ...``. A field is
 
 ``observation.sync``: ``slop`` (seconds, > 0, default 0.05) and ``queue_size`` (default 10) of
 the approximate-time synchroniser (see :mod:`cq2l_ros.robot.sync`). Stamps are the messages'
-header stamps when every input type has a header, else their arrival (bag) times.
+header stamps when every input type has a header, else their arrival (bag) times (a zero,
+i.e. unset, header stamp counts as none).
 ``observation.max_age``: seconds, or absent (no age check).
 
 ``command`` (required): ``topic``, ``type``, ``actions`` (>= 1 entries, action index = position;

@@ -5,9 +5,9 @@ Steps, for a bag (or any time-ordered stream of ``(topic, stamp_ns, msg)``):
 1. Each message of an observation input is turned into its values at once; one that lacks a
    mapped joint or element is counted (``skipped``) and ignored. With several inputs the values
    are synchronised (:mod:`cq2l_ros.robot.sync`, on header stamps when every input type has a
-   header, else on bag times). An observation's time is the bag time of the latest message of
-   its set: the moment all of it was known. All ordering below uses bag times, one clock, so a
-   robot whose header stamps run on sim time is handled too.
+   header, else on bag times; a zero header stamp counts as none). An observation's time is
+   the bag time of the latest message of its set: the moment all of it was known. All ordering
+   below uses bag times, one clock, so a robot whose header stamps run on sim time is handled too.
 2. **Which command goes with observation t:** the first command logged after observation t and
    no later than observation t+1 — the command answering t, the one executed from t to t+1.
    None in that window: the pair is dropped (``no_command``); its first command farther than
@@ -124,7 +124,7 @@ def build_transitions(
                 continue
             for path in source.fields:
                 found[(topic, path.text)] += 1
-            stamp = stamp_ns(msg) if on_headers else time_ns
+            stamp = (stamp_ns(msg) if on_headers else None) or time_ns  # an unstamped (zero) header: bag time
             matched = sync.add(topic, stamp, (time_ns, values))
             if matched is not None:
                 obs_times.append(max(t for t, _ in matched.values()))
