@@ -159,7 +159,7 @@ def plot_run(ax: Any, curve: Frame, selection: Mapping[str, Any] | None = None) 
                                 markeredgecolor="tab:red", linestyle="none", label=f"selected ({int(chosen)} updates)")
             artists["selected"] = ring
         handles = [a for a in (line, crit, artists["selected"]) if a is not None]
-        ax.legend(handles, [h.get_label() for h in handles], loc="lower right", fontsize="small")
+        twin.legend(handles, [h.get_label() for h in handles], loc="best", fontsize="small")  # on top of both
     return artists
 
 
