@@ -263,3 +263,107 @@ def test_policy_refuses_a_bad_mapping_or_a_model_of_another_shape_at_start(graph
     acrobot = Learner(make_config("cq2l", env_id="Acrobot-v1")).checkpoint().save(tmp_path / "a.json")
     with pytest.raises(ValueError, match="parameter checkpoint: .*6 inputs and 3 actions.*gives 4 and 2"):
         PolicyNode(context=graph.context, parameter_overrides=params(mapping_file=MAPPING, checkpoint=str(acrobot)))
+
+
+# ---- the round trip: drive and record -> transitions -> train -> serve -> drive ------------------
+
+
+class RobotRecorder:
+    """Records the robot's topics (typed) into a bag with ``cq2l_ros.robot.bags.TypedBagWriter``,
+    stamped by the node clock on arrival, as ``ros2 bag record joint_states cmd episode`` would.
+    """
+
+    TOPICS = {"joint_states": "sensor_msgs/msg/JointState", "cmd": "std_msgs/msg/Float64",
+              "episode": "std_msgs/msg/UInt32"}
+
+    def __init__(self, graph: Graph, path) -> None:
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        from cq2l_ros.nodes.robot_io import message_type
+        from cq2l_ros.robot.bags import TypedBagWriter
+
+        self.node = graph.node("robot_recorder")
+        self.writer = TypedBagWriter(path, clock=lambda: self.node.get_clock().now().nanoseconds)
+        self.counts = dict.fromkeys(self.TOPICS, 0)
+        self.recording = True
+        latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        for topic, type_name in self.TOPICS.items():
+            self.writer.add_topic(topic, type_name)
+            self.node.create_subscription(message_type(type_name), topic, self._record(topic, type_name),
+                                          latched if topic == "episode" else QoSProfile(depth=1000), raw=True)
+
+    def _record(self, topic: str, type_name: str):
+        def record(raw: bytes) -> None:
+            if not self.recording:
+                return
+            self.writer.write(topic, None, self.writer.typestore.deserialize_cdr(raw, type_name))
+            self.counts[topic] += 1
+
+        return record
+
+    def stop(self):
+        """Stop recording; the bag's path."""
+        self.recording = False
+        return self.writer.close()
+
+
+def trained_checkpoint(transitions, updates: int, seed: int):
+    """A CQ2L CartPole policy after ``updates`` updates on ``transitions``."""
+    from cq2l_ros.learners import Learner, make_config
+    from cq2l_ros.training import train_offline
+
+    learner = Learner(make_config("cq2l", seed=seed))
+    train_offline(learner, transitions, updates, eval_every=0, eval_episodes=1)
+    return learner.checkpoint({"updates": updates}, include_training_state=False)
+
+
+def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
+    from cq2l_ros.checkpoint import GreedyPolicy
+    from cq2l_ros.data.bags import read_bag
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+    from cq2l_ros.resources import BUNDLED_BAG
+    from cq2l_ros.robot.transitions import read_robot_bag
+
+    # A policy trained on the bundled (lock-step) bag drives the robot through the mapping.
+    first = trained_checkpoint(read_bag(BUNDLED_BAG, 4, 2).transitions, 1000, seed=5)
+    node = policy_node(graph, checkpoint=str(first.save(tmp_path / "first.json")), subscribe_model=True)
+    recorder = RobotRecorder(graph, tmp_path / "robot_bag")
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=2, rate_hz=100.0)))
+    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    graph.spin_for(0.1)
+    summary = bridge.summary()
+    # Played step by step that policy makes 164 and 77 on these episodes (random play: about 22);
+    # a stale tick (the last command held once more) changes little.
+    assert summary["mean_return"] >= 50, summary["returns"]
+    # A state may be dropped on the way (the policy reads the newest only), never answered unsafely.
+    assert node.commands > 0.8 * bridge.steps and sum(node.safe.values()) == 0
+    bag = recorder.stop()
+
+    # The log through the mapping: one transition per step that had its own command.
+    transitions, counts = read_robot_bag(bag, MAPPING)
+    assert counts.skipped_total == 0 and counts.beyond_tolerance == 0 and counts.episodes == 2
+    assert bridge.steps - summary["stale_command_ticks"] - 1 <= len(transitions) <= bridge.steps
+    assert np.all(transitions.rewards == 1.0) and np.all(np.isin(transitions.actions, [0, 1]))
+    ended = [r < 200 for r in summary["returns"]]  # else truncated at 200 steps
+    assert counts.terminated == sum(ended)
+    assert counts.truncated == sum(not e for e in ended[:-1])  # the log's last episode has no next one
+
+    # Train on it, serve the new model (as the trainer does, on cq2l/policy_model), drive again.
+    from std_msgs.msg import String
+
+    from cq2l_ros.nodes.common import MODEL_QOS
+
+    second = trained_checkpoint(transitions, 300, seed=0)
+    publisher = recorder.node.create_publisher(String, "cq2l/policy_model", MODEL_QOS)
+    publisher.publish(String(data=second.to_json(include_training_state=False)))
+    assert graph.spin_until(lambda: node.models_loaded == 2)
+    again = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=1, rate_hz=100.0, seed=1)))
+    assert graph.spin_until(lambda: again.done.done(), 30)
+    result = again.summary()
+    assert result["episodes"] == 1 and again.exit_code == 0
+    if result["stale_command_ticks"] == 0:  # every step its own answer: the served model, step by step
+        policy = GreedyPolicy(second)
+        assert result["returns"] == play_directly(lambda s: 2.0 * policy.act(np.asarray(s)) - 1.0, 1, seed=1)
