@@ -139,9 +139,34 @@ def _source_spec(spec: DatasetSpec) -> DatasetSpec:
     return source
 
 
+def bag_metadata(path: str | os.PathLike) -> dict:
+    """The package metadata of a bag, read without reading its messages."""
+    from rosbags.rosbag2 import Reader
+
+    from cq2l_ros.data.bags import parse_bag_metadata
+
+    with Reader(Path(path)) as reader:
+        return parse_bag_metadata(reader.storage.metadata.custom, path)
+
+
+def check_matches(spec: DatasetSpec, path: str | os.PathLike) -> None:
+    """``ValueError`` if the bag at ``path`` was not collected as ``spec`` says (another
+    environment, behaviour, seed, epsilon or length: e.g. a quick run's bag under a full name).
+    """
+    meta = bag_metadata(path)
+    behavior = "checkpoint" if spec.collector == "expert" else spec.collector
+    wanted = {"env_id": spec.env_id, "behavior": behavior, "seed": spec.seed, "epsilon": spec.epsilon,
+              "steps": spec.steps}
+    wrong = {k: (meta.get(k), v) for k, v in wanted.items() if meta.get(k) != v}
+    if wrong:
+        found = ", ".join(f"{k} {got!r} (spec {want!r})" for k, (got, want) in wrong.items())
+        raise ValueError(f"{path}: holds another dataset than {spec.name}: {found}")
+
+
 def ensure_dataset(spec: DatasetSpec, root: str | os.PathLike, progress=None) -> Path:
     """The bag of ``spec`` under ``root``, collected first if it is missing (an expert's
     source dataset too). ``progress(done, total)`` is called every 1000 steps of a collection.
+    ``ValueError`` if a bag is there but was collected otherwise (``check_matches``).
     """
     from cq2l_ros.behavior import collect
     from cq2l_ros.data.bags import write_bag
@@ -149,8 +174,10 @@ def ensure_dataset(spec: DatasetSpec, root: str | os.PathLike, progress=None) ->
 
     path = spec.path(root)
     agent = agent_path(spec, root)
-    if path.exists() and (spec.collector != "dqn" or agent.exists()):
-        return path
+    if path.exists():
+        check_matches(spec, path)
+        if spec.collector != "dqn" or agent.exists():
+            return path
     policy = spec.collector
     extra: dict = {}
     if spec.collector == "expert":

@@ -143,3 +143,10 @@ def test_collect_saves_the_behaviour_agent_that_an_expert_replays(tmp_path, caps
                  "200", "--seed", "5", "--out", str(tmp_path / "expert"), "--quiet", "--json"]) == 0
     meta = read_bag(tmp_path / "expert").metadata
     assert meta["behavior"] == "checkpoint" and meta["epsilon"] == 0.05 and meta["behavior_seed"] == 5
+
+
+def test_ensure_dataset_refuses_a_bag_collected_otherwise(tmp_path):
+    spec = replace(find_spec("cartpole/random"), steps=200)
+    ensure_dataset(spec, tmp_path)
+    with pytest.raises(ValueError, match=r"another dataset than cartpole/random: steps 200 \(spec 300\)"):
+        ensure_dataset(replace(spec, steps=300), tmp_path)
