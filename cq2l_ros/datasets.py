@@ -201,9 +201,7 @@ def ensure_dataset(spec: DatasetSpec, root: str | os.PathLike, progress=None) ->
 
 def describe(spec: DatasetSpec, root: str | os.PathLike) -> dict:
     """The spec with what its bag's metadata says (steps, episodes, returns, wall time)."""
-    from cq2l_ros.data.bags import scan_bag
-
-    meta = scan_bag(spec.path(root)).metadata
+    meta = bag_metadata(spec.path(root))
     keys = ("steps", "episodes", "mean_return", "max_return", "collection_wall_s", "package_version")
     return {**spec.to_dict(), **{k: meta.get(k) for k in keys}}
 
