@@ -447,7 +447,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise CliError(f"no such bag: {missing[0]}")
     members = grid(sweep_axes(args))
     common = ["--steps", str(args.steps), "--eval-every", str(args.eval_every), "--eval-episodes",
-              str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every)]
+              str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every), "--select", args.select]
     for flag, value in (("--env", args.env), ("--episodes", args.episodes), ("--episode-range", args.episode_range),
                         ("--window", args.window)):
         if value is not None:
@@ -724,6 +724,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints (default 1000)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process and one BLAS thread each "
                    "(default 1; use the number of cores)")
+    p.add_argument("--select", choices=["fqe", "td", "none"], default="fqe",
+                   help="each member's offline choice among its candidate policies, as cq2l train --select (default fqe)")
     p.add_argument("--vectorise", action="store_true", help="train the members whose circuits share a shape "
                    "(quantum, one depth, encoding and batch size) in groups, each group one stacked computation in "
                    "one process, --jobs groups at a time; results equal the separate runs to rounding (others run "

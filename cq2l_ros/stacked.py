@@ -123,21 +123,24 @@ class StackedLearner:
         for m in self.members:
             m.init_from_data(obs)
 
-    def update(self, batches: Sequence[Transitions]) -> list[UpdateStats]:
-        """One gradient step of every member on its own batch (``batches[i]`` for member i)."""
-        if len(batches) != self.size:
-            raise ValueError(f"{len(batches)} batches for {self.size} members")
+    def update(self, batches: Sequence[Transitions] | Transitions) -> list[UpdateStats]:
+        """One gradient step of every member on its own batch: ``batches[i]`` for member i, or
+        one ``Transitions`` of ``S x B`` rows, member i's batch at rows ``i B .. (i+1) B``.
+        """
+        whole = batches if isinstance(batches, Transitions) else Transitions.concatenate(list(batches))
+        batch_size = self.members[0].config.batch_size
+        if len(whole) != self.size * batch_size:
+            raise ValueError(f"{len(whole)} transitions for {self.size} members of batch {batch_size}")
         x_slot = np.where(self.double_q, self.updates % 2, 0).astype(np.int64)
         if self.kernels is None:
-            names, grads, stats = [], [], []
-            for m, batch in zip(self.members, batches):
-                name, g, s = m.gradients(batch)
-                names.append(name)
+            grads, stats = [], []
+            for i, m in enumerate(self.members):
+                _, g, s = m.gradients(whole.take(slice(i * batch_size, (i + 1) * batch_size)))
                 grads.append(g)
                 stats.append(s)
             stacked = {k: np.stack([g[k] for g in grads]) for k in self.params}
         else:
-            stacked, stats = self._compiled_gradients(x_slot, batches)
+            stacked, stats = self._compiled_gradients(x_slot, whole)
         self._adam_step(x_slot, stacked)
         for i, m in enumerate(self.members):
             m.updates += 1
@@ -146,19 +149,18 @@ class StackedLearner:
                     p[1, i] = p[0, i]
         return stats
 
-    def _compiled_gradients(self, x_slot: np.ndarray, batches: Sequence[Transitions]
+    def _compiled_gradients(self, x_slot: np.ndarray, whole: Transitions
                             ) -> tuple[dict[str, np.ndarray], list[UpdateStats]]:
-        obs = np.stack([b.obs for b in batches])
-        next_obs = np.stack([b.next_obs for b in batches])
+        size = self.size
+        obs, next_obs = whole.obs.reshape(size, -1, whole.obs_dim), whole.next_obs.reshape(size, -1, whole.obs_dim)
         if self._scale is not None:  # the kernels take the scaled observations, as QuantumQ's compiled path
             obs, next_obs = obs * self._scale, next_obs * self._scale
         p, c = self.params, self._circuit
-        size = self.size
         stats, d_phi, d_lam, d_nu = self.kernels.stacked_update(
             p["phi"].reshape((2 * size,) + p["phi"].shape[2:]), p["lam"].reshape((2 * size,) + p["lam"].shape[2:]),
-            p["nu"].reshape(2 * size, -1), x_slot, self.double_q, obs, next_obs,
-            np.stack([b.actions for b in batches]), np.stack([b.rewards for b in batches]),
-            np.stack([b.terminated for b in batches]), self.gamma, self.alpha, self.delta, self._arctan,
+            p["nu"].reshape(2 * size, -1), x_slot, self.double_q, np.ascontiguousarray(obs),
+            np.ascontiguousarray(next_obs), whole.actions.reshape(size, -1), whole.rewards.reshape(size, -1),
+            whole.terminated.reshape(size, -1), self.gamma, self.alpha, self.delta, self._arctan,
             c.cz_diagonal, c.observable_signs)
         return {"phi": d_phi, "lam": d_lam, "nu": d_nu}, [UpdateStats(*row) for row in stats.tolist()]
 
@@ -191,13 +193,13 @@ class StackedLearner:
                 stack[index], self.moments["m"][k][index], self.moments["v"][k][index] = param, m, v
 
 
-def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, batch_size: int) -> list[Transitions]:
-    """Each member's batch, drawn from its own Generator exactly as ``ReplayBuffer.sample``
-    draws it, from the buffer's ``rows``; gathered in one indexing.
+def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, batch_size: int) -> Transitions:
+    """Every member's batch, drawn from its own Generator exactly as ``ReplayBuffer.sample``
+    draws it from the buffer's ``rows``, gathered in one indexing: member i's at rows
+    ``i batch_size .. (i+1) batch_size``.
     """
     index = np.concatenate([m.rng.integers(0, rows.shape[0], size=batch_size) for m in learners])
-    whole = Transitions.from_rows(rows[index], obs_dim)
-    return [whole.take(slice(i * batch_size, (i + 1) * batch_size)) for i in range(len(learners))]
+    return Transitions.from_rows(rows[index], obs_dim)
 
 
 def train_stacked(

@@ -59,11 +59,11 @@ def test_stacked_members_draw_the_same_batches_and_end_where_single_runs_end(mon
     stack = StackedLearner([Learner(c) for c in configs()])
     rows = buffer.transitions().to_rows(np.float64)
     for step in range(UPDATES):
-        batches = sample_batches(stack.members, rows, data.obs_dim, BATCH)
-        for member, batch in enumerate(batches):
-            want = drawn[member][step]
+        whole = sample_batches(stack.members, rows, data.obs_dim, BATCH)
+        for member in range(len(MEMBERS)):
+            batch, want = whole.take(slice(member * BATCH, (member + 1) * BATCH)), drawn[member][step]
             assert np.array_equal(batch.to_rows(np.float64), want.to_rows(np.float64))
-        stack.update(batches)
+        stack.update(whole if step % 2 else [drawn[m][step] for m in range(len(MEMBERS))])
     for single, member in zip(alone, stack.members):
         assert member.updates == single.updates == UPDATES
         want, got = parameters(single), parameters(member)
@@ -122,3 +122,18 @@ def test_members_of_other_shapes_are_refused():
     with pytest.raises(ValueError, match="share one quantum circuit shape"):
         StackedLearner([Learner(make_config("cq2l", n_layers=2)), Learner(make_config("cq2l", n_layers=3))])
     assert isinstance(Learner(make_config("cq2l")).networks["A"], QuantumQ)
+
+
+def test_warmup_compiles_what_a_run_and_a_sweep_use(monkeypatch):
+    from cq2l_ros.quantum import backend
+
+    monkeypatch.setenv("CQ2L_BACKEND", "numpy")
+    assert backend.warmup() == {}
+    if not backend.numba_available():
+        pytest.skip("numba not installed")
+    monkeypatch.setenv("CQ2L_BACKEND", "numba")
+    steps = backend.warmup()
+    assert {"update (double Q)", "update (target network)", "act", "serve", "stacked update"} <= set(steps)
+    k = backend.kernels()
+    for kernel in (k.q_update_forward, k.q_backward, k.double_q_loss, k.forward, k.backward, k.serve, k.stacked_update):
+        assert kernel.signatures  # compiled (or loaded from the cache) for the types a run passes
