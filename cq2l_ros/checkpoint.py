@@ -3,8 +3,9 @@
 A checkpoint (file or ``/cq2l/policy_model`` message) is one JSON object::
 
     {
-      "format": "cq2l_ros.checkpoint", "version": 1,
-      "architecture": {...},                 # QFunction.architecture(): qubits, layers, gates ...
+      "format": "cq2l_ros.checkpoint", "version": 2,
+      "task": {...},                         # task.TaskSpec.to_dict(): inputs, actions, circuit, input scale
+      "architecture": {...},                 # QFunction.architecture(): qubits, layers, gates, input_scale ...
       "networks": {"A": {"phi": {"shape": [6, 4, 3], "data": [...]}, ...}, "B": {...}},
       "policy": ["A", "B"],                  # the policy's Q is the mean over these networks
       "training_state": {...} | null,        # optimiser moments etc., for resuming (optional)
@@ -14,6 +15,20 @@ A checkpoint (file or ``/cq2l/policy_model`` message) is one JSON object::
 Arrays are ``{"shape": [...], "data": [flat row-major float64 values]}``; JSON floats are
 printed with ``repr`` so values round-trip exactly. Every size a checkpoint asks for is
 bounded by the limits below and checked before any array or Q-function is built.
+
+Versions (the policy):
+
+- **1** (until the task spec): no ``"task"``; one input per qubit; no input scaling. Read as
+  before: the task is the preset of ``metadata.env_id`` (depth and encoding from the
+  architecture), or, for another env id, the task the architecture implies.
+- **2**: adds ``"task"`` (required; its ``input_scale`` resolved to numbers) and, in the
+  architecture, ``input_scale`` (absent: none) and ``obs_dim`` other than ``n_qubits`` (inputs
+  re-uploaded in groups). The task must agree with the architecture.
+
+This build writes the newest version and reads every version listed in ``READS``; a change a
+reader must understand to compute the same Q-values gets a new version number (and an entry
+here); older versions keep loading, mapped onto the newest as above. A version this build does
+not know is refused with one line (``CheckpointError``), never guessed at.
 """
 
 from __future__ import annotations
@@ -27,26 +42,38 @@ from typing import Any
 
 import numpy as np
 
+from cq2l_ros.envs import ENVS
 from cq2l_ros.fileio import write_atomic
-from cq2l_ros.qfunctions import ENCODINGS, MLPQ, QFunction, QuantumEnsemble, QuantumQ, SingleQubitQ, build_qfunction
+from cq2l_ros.qfunctions import MLPQ, QFunction, QuantumEnsemble, QuantumQ, SingleQubitQ, build_qfunction
 from cq2l_ros.quantum import FINAL_GATES, LAYER_GATES
 from cq2l_ros.quantum.density import NoiseModel, noisy_q_values
 from cq2l_ros.quantum.single_qubit import READOUTS
 from cq2l_ros.quantum.statevector import MAX_QUBITS
+from cq2l_ros.task import (
+    ENCODINGS,
+    MAX_ACTIONS,
+    MAX_INPUT_SCALE,
+    MAX_LAYERS,
+    MAX_OBS_DIM,
+    TaskError,
+    TaskSpec,
+    groups,
+    preset,
+    task_for,
+)
 
 FORMAT = "cq2l_ros.checkpoint"
-VERSION = 1
+#: The version this build writes.
+VERSION = 2
+#: The versions this build reads (module docstring: the versioning policy).
+READS = (1, 2)
 
 # ---- Limits: what a checkpoint or model message may ask for ----------------------------------
 # All are checked on the parsed JSON before any array or Q-function is built, so a small
 # message cannot make the reader allocate a large model. They are far above the paper's
-# models (62-94 parameters, 2 networks). MAX_QUBITS (8) is the simulator's own cap.
-#: Layers of a circuit (the paper uses 3 and 5).
-MAX_LAYERS = 32
-#: Input features of an MLP or a single-qubit circuit (a quantum circuit has one per qubit).
-MAX_OBS_DIM = 256
-#: Actions: outputs of an MLP, observables of a circuit (a single qubit has at most 3).
-MAX_ACTIONS = 256
+# models (62-94 parameters, 2 networks). MAX_QUBITS (8) is the simulator's own cap; the
+# task's limits (task.py) are the checkpoint's: MAX_LAYERS (32) layers, MAX_OBS_DIM (256)
+# inputs, MAX_ACTIONS (256) actions (a single qubit has at most 3).
 #: Hidden layers of an MLP, and the width of each.
 MAX_HIDDEN_LAYERS = 8
 MAX_HIDDEN_WIDTH = 1024
@@ -161,6 +188,12 @@ class Checkpoint:
     policy: list[str]
     metadata: dict[str, Any] = field(default_factory=dict)
     training_state: dict[str, Any] | None = None
+    #: The task the model is for (``None``: the one the architecture and env id imply, ``implied_task``).
+    task: TaskSpec | None = None
+
+    def __post_init__(self) -> None:
+        if self.task is None:
+            self.task = implied_task(self.architecture, self.metadata)
 
     def qfunctions(self) -> dict[str, QFunction]:
         """One rebuilt Q-function per network."""
@@ -171,6 +204,7 @@ class Checkpoint:
         obj = {
             "format": FORMAT,
             "version": VERSION,
+            "task": self.task.to_dict() if self.task is not None else None,
             "architecture": self.architecture,
             "networks": {
                 name: {k: encode_array(v) for k, v in params.items()}
@@ -207,10 +241,11 @@ class Checkpoint:
             raise CheckpointError(f"{source}: top level must be a JSON object")
         if obj.get("format") != FORMAT:
             raise CheckpointError(f"{source}: 'format' must be {FORMAT!r}, got {_brief(obj.get('format'))}")
-        if type(obj.get("version")) is not int or obj["version"] != VERSION:
-            raise CheckpointError(
-                f"{source}: unsupported checkpoint version {_brief(obj.get('version'))} (this build reads {VERSION})"
-            )
+        version = obj.get("version")
+        if type(version) is not int or version not in READS:
+            newer = " (written by a newer cq2l_ros?)" if type(version) is int and version > VERSION else ""
+            raise CheckpointError(f"{source}: unsupported checkpoint version {_brief(version)}{newer}; "
+                                  f"this build reads versions {', '.join(map(str, READS))}")
         for key in ("architecture", "networks", "policy"):
             if key not in obj:
                 raise CheckpointError(f"{source}: missing '{key}'")
@@ -242,6 +277,13 @@ class Checkpoint:
         state = obj.get("training_state")
         if state is not None and not isinstance(state, dict):
             raise CheckpointError(f"{source}: 'training_state' must be an object or null")
+        if version >= 2:
+            if "task" not in obj:
+                raise CheckpointError(f"{source}: missing 'task' (required from version 2)")
+            # null: a model no task describes (written when implied_task finds none)
+            task = implied_task(arch, metadata) if obj["task"] is None else _checked_task(obj["task"], arch, source)
+        else:
+            task = implied_task(arch, metadata)
         # Every size is known to be within the limits: now the arrays are built.
         networks = {
             name: {p: decode_array(params[p], f"{source}: networks.{name}.{p}") for p in shapes}
@@ -253,6 +295,7 @@ class Checkpoint:
             policy=list(policy),
             metadata=decode_tree(metadata, f"{source}: metadata"),
             training_state=decode_tree(state, f"{source}: training_state") if state is not None else None,
+            task=task,
         )
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -273,8 +316,60 @@ class Checkpoint:
         return cls.from_json(data, str(path))
 
 
+def implied_task(arch: dict[str, Any], metadata: dict[str, Any]) -> TaskSpec | None:
+    """The task of a checkpoint that names none (version 1): the preset of ``metadata.env_id``
+    with the architecture's depth and encoding, else the task the architecture implies
+    (``None`` if it implies none, e.g. more actions than derived observables can give).
+    """
+    kind = arch.get("kind")
+    obs_dim = arch.get("obs_dim", arch.get("n_qubits"))
+    n_actions = arch.get("n_actions", len(arch.get("observables") or []))
+    scale = arch.get("input_scale")
+    env_id = metadata.get("env_id") if isinstance(metadata, dict) else None
+    try:
+        if kind == "quantum":
+            base = {"obs_dim": obs_dim, "n_actions": n_actions, "n_qubits": arch["n_qubits"],
+                    "n_layers": arch["n_layers"], "observables": arch["observables"],
+                    "encoding": arch.get("encoding", "linear")}
+        else:
+            fits = env_id in ENVS and (ENVS[env_id].obs_dim, ENVS[env_id].n_actions) == (obs_dim, n_actions)
+            base = preset(env_id).to_dict() if fits else task_for(obs_dim, n_actions).to_dict()
+            if kind == "single_qubit":
+                base["n_layers"] = arch["n_layers"]
+        name = env_id if isinstance(env_id, str) and env_id else "task"
+        spec = ENVS.get(name)
+        extra = {"max_episode_steps": spec.max_episode_steps, "solved_return": spec.solved_return} if spec else {}
+        return TaskSpec.from_dict({**base, **extra, "name": name, "input_scale": scale or "none"})
+    except (TaskError, KeyError, TypeError):
+        return None
+
+
+def _checked_task(obj: Any, arch: dict[str, Any], source: str) -> TaskSpec:
+    """The ``"task"`` of a version-2 checkpoint, checked against the (already checked) architecture."""
+    try:
+        task = TaskSpec.from_dict(obj, f"{source}: task")
+    except TaskError as err:
+        raise CheckpointError(str(err)) from None
+    if task.input_scale is None:
+        raise CheckpointError(f"{source}: task.input_scale must be numbers in a checkpoint, not 'data'")
+    kind = arch["kind"]
+    implied = {"obs_dim": arch.get("obs_dim", arch.get("n_qubits")),
+               "n_actions": arch.get("n_actions", len(arch.get("observables", []))),
+               "input_scale": tuple(float(v) for v in arch.get("input_scale") or [1.0] * task.obs_dim)}
+    if kind == "quantum":
+        implied.update(n_qubits=arch["n_qubits"], n_layers=arch["n_layers"], encoding=arch.get("encoding", "linear"),
+                       observables=tuple(tuple(o) for o in arch["observables"]))
+    for key, want in implied.items():
+        if getattr(task, key) != want:
+            raise CheckpointError(f"{source}: task.{key} is {_brief(getattr(task, key))}, "
+                                  f"the architecture has {_brief(want)}")
+    return task
+
+
 def _brief(value: Any) -> str:
     """A short description of a JSON value for an error message (never a huge repr)."""
+    if isinstance(value, (list, tuple, dict)) and len(value) > 8:
+        return f"{'an object' if isinstance(value, dict) else 'a list'} of {len(value)}"
     if isinstance(value, (list, dict)):
         return f"{'a list' if isinstance(value, list) else 'an object'} of {len(value)}"
     if isinstance(value, str) and len(value) > 40:
@@ -299,9 +394,9 @@ def _agrees(arch: dict[str, Any], key: str, want: Any, source: str) -> None:
 #: Architecture keys that only describe (text, or lists of text), per kind: the others are checked.
 _CHECKED_KEYS = {
     "quantum": {"kind", "n_qubits", "n_layers", "obs_dim", "n_actions", "observables", "encoding",
-                "layer_gates", "final_gates"},
-    "single_qubit": {"kind", "n_qubits", "n_layers", "obs_dim", "n_actions", "readouts"},
-    "mlp": {"kind", "obs_dim", "n_actions", "hidden", "activation"},
+                "layer_gates", "final_gates", "input_scale"},
+    "single_qubit": {"kind", "n_qubits", "n_layers", "obs_dim", "n_actions", "readouts", "input_scale"},
+    "mlp": {"kind", "obs_dim", "n_actions", "hidden", "activation", "input_scale"},
 }
 
 
@@ -335,7 +430,10 @@ def architecture_shapes(arch: dict[str, Any], source: str = "checkpoint") -> dic
                 f"{source}: unknown gate order {_brief(layer)} / {_brief(final)}; this build knows "
                 f"{list(LAYER_GATES)} per layer and {list(FINAL_GATES)} at the end"
             )
-        _agrees(arch, "obs_dim", n_qubits, source)
+        obs_dim = _integer(arch, "obs_dim", 1, MAX_OBS_DIM, source) if "obs_dim" in arch else n_qubits
+        if groups(obs_dim, n_qubits) > n_layers:
+            raise CheckpointError(f"{source}: architecture.obs_dim {obs_dim} on {n_qubits} qubits needs at least "
+                                  f"{groups(obs_dim, n_qubits)} layers, got {n_layers}")
         _agrees(arch, "n_actions", len(observables), source)
         shapes = QuantumQ.parameter_shapes(n_qubits, n_layers, len(observables))
     elif kind == "single_qubit":
@@ -359,6 +457,12 @@ def architecture_shapes(arch: dict[str, Any], source: str = "checkpoint") -> dic
         shapes = MLPQ.parameter_shapes(obs_dim, n_actions, tuple(hidden))
     else:
         raise CheckpointError(f"{source}: unknown Q-function kind {_brief(kind)}; known: {', '.join(_CHECKED_KEYS)}")
+    if "input_scale" in arch:
+        scale = arch["input_scale"]
+        if (not isinstance(scale, list) or len(scale) != obs_dim
+                or not all(type(v) in (int, float) and 0 < v <= MAX_INPUT_SCALE for v in scale)):
+            raise CheckpointError(f"{source}: architecture.input_scale must be {obs_dim} positive numbers "
+                                  f"(at most {MAX_INPUT_SCALE:g}), got {_brief(scale)}")
     for key, value in arch.items():
         if key not in _CHECKED_KEYS[kind] and not (
             isinstance(value, str) or (isinstance(value, list) and all(isinstance(v, str) for v in value))

@@ -25,9 +25,9 @@ import numpy as np
 
 from cq2l_ros.checkpoint import Checkpoint
 from cq2l_ros.data.dataset import Transitions
-from cq2l_ros.envs import ENVS
 from cq2l_ros.optim import Adam
-from cq2l_ros.qfunctions import MLPQ, QFunction, build_qfunction, make_qfunction
+from cq2l_ros.qfunctions import QFunction, build_qfunction, make_qfunction
+from cq2l_ros.task import TaskSpec, preset, scale_from_data
 
 
 def default_learning_rates() -> dict[str, float]:
@@ -81,7 +81,8 @@ class LearnerConfig:
     ``cq2l train`` flags and the ``trainer_node`` parameters from the fields made by ``_setting``.
     """
 
-    env_id: str = "CartPole-v0"
+    env_id: str = "CartPole-v0"  # the task's name (a gym id for the presets)
+    task: dict[str, Any] | None = None  # TaskSpec.to_dict() of the task; None: the preset of env_id
     qfunction: str = "quantum"  # quantum | single_qubit | mlp (set by the learner preset)
     n_layers: int | None = _setting(None, "circuit layers (default: the environment's, 5)", kind=int, minimum=1,
                                     flag="--layers")
@@ -120,6 +121,12 @@ class LearnerConfig:
             raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.objective == BEHAVIOR_CLONING and self.double_q:
             raise ValueError("behaviour cloning trains one network: double_q must be False")
+        if self.task is not None:
+            self.task_spec()  # TaskError (a ValueError) naming the key
+
+    def task_spec(self) -> TaskSpec:
+        """The task: ``task`` if given, else the preset of ``env_id``."""
+        return preset(self.env_id) if self.task is None else TaskSpec.from_dict(self.task, "learner task")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -150,7 +157,8 @@ BEHAVIOR_CLONING = "behavior_cloning"
 OBJECTIVES = ("q_learning", BEHAVIOR_CLONING)
 
 #: Settings fixed when training starts: a resumed run that asks for another value is refused.
-FIXED_AT_START = ("env_id", "qfunction", "objective", "n_layers", "encoding", "double_q", "mlp_hidden", "lambda_init", "seed")
+FIXED_AT_START = ("env_id", "task", "qfunction", "objective", "n_layers", "encoding", "double_q", "mlp_hidden",
+                  "lambda_init", "seed")
 
 
 #: The learners of the paper's comparisons, as overrides of ``LearnerConfig``.
@@ -188,7 +196,7 @@ def resume_config(saved: LearnerConfig, overrides: dict[str, Any]) -> tuple[Lear
         old = getattr(saved, name)
         if value is None or value == old:
             continue
-        if name == "n_layers" and old is None and value == ENVS[saved.env_id].n_layers:
+        if name == "n_layers" and old is None and value == saved.task_spec().n_layers:
             continue  # the environment's depth, named explicitly
         if name in FIXED_AT_START:
             raise ValueError(f"cannot change {name} on resume ({old!r} in the checkpoint, {value!r} asked)")
@@ -291,9 +299,21 @@ class Learner:
 
     def _new_qfunction(self, seed: int) -> QFunction:
         cfg = self.config
-        if cfg.qfunction == "mlp":
-            return MLPQ.for_env(cfg.env_id, hidden=cfg.mlp_hidden, seed=seed)
-        return make_qfunction(cfg.qfunction, cfg.env_id, seed, cfg.n_layers, cfg.encoding)
+        return make_qfunction(cfg.qfunction, cfg.task_spec(), seed, cfg.n_layers, cfg.encoding, cfg.mlp_hidden)
+
+    @property
+    def task(self) -> TaskSpec:
+        """The task as trained: the config's, with the circuit's depth and encoding and the
+        input scale in use (resolved from the data by ``init_from_data``; none before).
+        """
+        net = next(iter(self.networks.values()))
+        task = self.config.task_spec()
+        if getattr(net, "circuit", None) is not None and hasattr(net, "encoding"):  # a QuantumQ
+            task = task.with_circuit(net.circuit.n_layers, net.encoding)
+        elif hasattr(net, "n_layers"):
+            task = task.with_circuit(net.n_layers)
+        scale = net.input_scale if net.input_scale is not None else np.ones(task.obs_dim)
+        return replace(task, input_scale=tuple(float(v) for v in scale))
 
     @property
     def policy_names(self) -> list[str]:
@@ -310,14 +330,29 @@ class Learner:
         return int(np.argmax(self.q_values(obs)))
 
     def init_from_data(self, obs: np.ndarray) -> None:
-        """Apply ``lambda_init="data"`` before the first update (no-op otherwise)."""
-        if self.config.lambda_init != "data" or self.updates:
+        """Before the first update (no-op after): fix the task's input scale if it is to come
+        from the data (``task.scale_from_data``), then apply ``lambda_init="data"``.
+        """
+        if self.updates:
             return
-        std = np.std(np.asarray(obs, dtype=float), axis=0)
+        obs = np.asarray(obs, dtype=float)
+        if self.config.task_spec().input_scale is None:
+            fixed = scale_from_data(obs)
+            for q in self.networks.values():
+                q.set_input_scale(fixed)
+        if self.config.lambda_init != "data":
+            return
+        net = next(iter(self.networks.values()))
+        scaled = obs if net.input_scale is None else obs * net.input_scale
+        std = np.std(scaled, axis=0)
         scale = np.clip(1.0 / np.maximum(std, 1e-8), 0.1, 100.0)
         for q in self.networks.values():
-            if "lam" in q.params:  # quantum circuits; an MLP has no input scaling
+            if "lam" not in q.params:  # an MLP has no input scaling
+                continue
+            if getattr(q, "direct", True):
                 q.params["lam"][...] = scale[None, :]
+            else:  # inputs re-uploaded in groups: each rotation gets its input's factor
+                q.params["lam"][...] = np.where(q.uploads >= 0, scale[np.maximum(q.uploads, 0)], 1.0)
 
     def lr_scale(self) -> float:
         """The schedule's factor on every learning rate at the current update: 1 for constant
@@ -404,6 +439,7 @@ class Learner:
             policy=self.policy_names,
             metadata=meta,
             training_state=state,
+            task=self.task,
         )
 
     @classmethod

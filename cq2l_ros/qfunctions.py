@@ -4,6 +4,10 @@ Every Q-function maps a batch of observations ``(B, D)`` to Q-values ``(B, A)``,
 trainable parameters as named float64 arrays in ``params``, and gives exact gradients of a
 loss from ``dL/dQ`` via ``forward(obs, keep=True)`` followed by ``backward(cache, dq)``.
 ``architecture()`` plus ``params`` is everything a checkpoint needs to rebuild it.
+
+Every Q-function may carry a fixed ``input_scale`` (one factor per input, not trained): the
+task's scaling (``task.TaskSpec.input_scale``), applied to the observation before anything
+else, so callers always pass observations in the task's own units.
 """
 
 from __future__ import annotations
@@ -14,11 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from cq2l_ros.envs import env_spec
 from cq2l_ros.quantum import FINAL_GATES, LAYER_GATES, ReuploadingCircuit, SingleQubitCircuit
 from cq2l_ros.quantum.single_qubit import READOUTS
+from cq2l_ros.task import ENCODINGS, TaskSpec, preset, upload_map
 
-ENCODINGS = ("linear", "arctan")
+__all__ = ["ENCODINGS", "MLPQ", "QFunction", "QuantumEnsemble", "QuantumQ", "SingleQubitQ", "build_qfunction",
+           "make_qfunction"]
 
 
 class QFunction(ABC):
@@ -28,6 +33,8 @@ class QFunction(ABC):
     obs_dim: int
     n_actions: int
     params: dict[str, np.ndarray]
+    #: Fixed per-input factors applied before anything else (``None``: none).
+    input_scale: np.ndarray | None = None
 
     @abstractmethod
     def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
@@ -85,6 +92,26 @@ class QFunction(ABC):
         """An independent Q-function with the same architecture and parameter values."""
         return build_qfunction(self.architecture(), {k: v.copy() for k, v in self.params.items()})
 
+    def set_input_scale(self, scale: np.ndarray | None) -> None:
+        """Fix the per-input factors (``None`` or all ones: no scaling); ``ValueError`` if malformed."""
+        if scale is not None:
+            scale = np.array(scale, dtype=float)
+            if scale.shape != (self.obs_dim,) or not np.all(np.isfinite(scale)) or not np.all(scale > 0):
+                raise ValueError(f"input_scale must be {self.obs_dim} positive finite numbers, got {scale.tolist()}")
+            if np.all(scale == 1.0):
+                scale = None
+        self.input_scale = scale
+
+    def _scaled(self, obs: np.ndarray) -> np.ndarray:
+        """Observations ``(B, D)`` times ``input_scale``."""
+        return obs if self.input_scale is None else obs * self.input_scale
+
+    def _scale_description(self, arch: dict[str, Any]) -> dict[str, Any]:
+        """``arch`` with ``input_scale`` when there is one (absent means none, as in version-1 files)."""
+        if self.input_scale is not None:
+            arch["input_scale"] = self.input_scale.tolist()
+        return arch
+
     def set_params(self, params: dict[str, np.ndarray]) -> None:
         """Replace the parameter values (names and shapes must match)."""
         for name, value in params.items():
@@ -107,6 +134,8 @@ class QuantumQ(QFunction):
     RX, RY, RZ, ``nu`` (A,) output scaling. Initialisation: phi ~ U[0, pi) from ``seed``,
     lam = 1, nu = 1. With ``encoding="arctan"`` the encoding angle is arctan(lam * s).
     ``backend`` picks the simulator (``quantum.backend``; default: the selected one).
+    ``obs_dim`` other than ``n_qubits``: layer ``l`` uploads input group ``l mod k``
+    (``task.upload_map``); the paper's circuits have one input per qubit.
     """
 
     kind = "quantum"
@@ -119,13 +148,22 @@ class QuantumQ(QFunction):
         encoding: str = "linear",
         seed: int = 0,
         backend: str | None = None,
+        obs_dim: int | None = None,
+        input_scale: np.ndarray | None = None,
     ) -> None:
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
         self.circuit = ReuploadingCircuit(n_qubits, n_layers, observables, backend=backend)
         self.encoding = encoding
-        self.obs_dim = n_qubits
+        self.obs_dim = n_qubits if obs_dim is None else int(obs_dim)
+        #: One input per qubit in every layer (the paper's circuits; the compiled kernels' case).
+        self.direct = self.obs_dim == n_qubits
+        #: ``(L, n)`` input index each encoding rotation uploads (-1: none), ``task.upload_map``.
+        self.uploads = upload_map(self.obs_dim, n_qubits, n_layers)
+        if not np.all(np.isin(np.arange(self.obs_dim), self.uploads)):
+            raise ValueError(f"{self.obs_dim} inputs on {n_qubits} qubits need more than {n_layers} layers")
         self.n_actions = len(observables)
+        self.set_input_scale(input_scale)
         rng = np.random.default_rng(seed)
         shapes = self.parameter_shapes(n_qubits, n_layers, self.n_actions)
         self.params = {
@@ -141,15 +179,36 @@ class QuantumQ(QFunction):
 
     @classmethod
     def for_env(cls, env_id: str, n_layers: int | None = None, **kwargs: Any) -> QuantumQ:
-        """The paper's circuit for ``env_id`` (qubits and observables from ``envs``)."""
-        spec = env_spec(env_id)
-        layers = spec.n_layers if n_layers is None else n_layers
-        return cls(spec.n_qubits, layers, [list(o) for o in spec.observables], **kwargs)
+        """The paper's circuit for ``env_id`` (the preset task of ``task.preset``)."""
+        return cls.for_task(preset(env_id), n_layers, **kwargs)
+
+    @classmethod
+    def for_task(cls, task: TaskSpec, n_layers: int | None = None, **kwargs: Any) -> QuantumQ:
+        """The circuit of ``task`` (qubits, layers, observables, inputs, scaling); ``n_layers``
+        and an ``encoding`` keyword override the task's.
+        """
+        kwargs.setdefault("encoding", task.encoding)
+        layers = task.n_layers if n_layers is None else n_layers
+        return cls(task.n_qubits, layers, [list(o) for o in task.observables], obs_dim=task.obs_dim,
+                   input_scale=task.scale_array(), **kwargs)
+
+    def layer_inputs(self, obs: np.ndarray) -> np.ndarray:
+        """The input each encoding rotation uploads, ``(B, L, n)``, of scaled observations ``(B, D)``
+        (0 where a rotation uploads nothing).
+        """
+        padded = np.concatenate([obs, np.zeros((obs.shape[0], 1))], axis=1)  # index -1: the zero column
+        return padded[:, self.uploads]
 
     def encoding_angles(self, obs: np.ndarray) -> np.ndarray:
-        """The encoding RX angles ``(B, L, n)`` of observations ``(B, n)``: ``lam * s``, or its arctan."""
-        scaled = self.params["lam"][None] * obs[:, None, :]  # (B, L, n)
-        return np.arctan(scaled) if self.encoding == "arctan" else scaled
+        """The encoding RX angles ``(B, L, n)`` of observations ``(B, D)`` in the task's units:
+        ``lam * s`` (``s`` scaled by ``input_scale``), or its arctan.
+        """
+        obs = self._scaled(obs)
+        if self.direct:
+            angles = self.params["lam"][None] * obs[:, None, :]  # (B, L, n)
+        else:
+            angles = self.params["lam"][None] * self.layer_inputs(obs)
+        return np.arctan(angles) if self.encoding == "arctan" else angles
 
     def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
         obs = self._check_obs(obs)
@@ -161,10 +220,12 @@ class QuantumQ(QFunction):
         self, obs: np.ndarray, next_obs: np.ndarray, other: QFunction
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Callable[[np.ndarray], dict[str, np.ndarray]]]:
         kernels = self.circuit.kernels
-        if kernels is None or not isinstance(other, QuantumQ) or other._shape_key() != self._shape_key():
+        if (kernels is None or not self.direct or not isinstance(other, QuantumQ)
+                or other._shape_key() != self._shape_key()):
             return super().forward_update(obs, next_obs, other)
-        # Compiled: all three passes in one stacked sweep, the backward sweep over s only.
-        obs, next_obs = self._check_obs(obs), self._check_obs(next_obs)
+        # Compiled: all three passes in one stacked sweep, the backward sweep over s only
+        # (the kernels take the scaled observations).
+        obs, next_obs = self._scaled(self._check_obs(obs)), self._scaled(self._check_obs(next_obs))
         if next_obs.shape != obs.shape:
             raise ValueError(f"next_obs {next_obs.shape} must have the shape of obs {obs.shape}")
         arctan = self.encoding == "arctan"
@@ -183,7 +244,8 @@ class QuantumQ(QFunction):
 
     def _shape_key(self) -> tuple:
         c = self.circuit
-        return c.n_qubits, c.n_layers, c.observables, c.entangle, self.encoding
+        scale = None if self.input_scale is None else tuple(self.input_scale)
+        return c.n_qubits, c.n_layers, c.observables, c.entangle, self.encoding, self.obs_dim, scale
 
     def sampled_q_values(self, obs: np.ndarray, shots: int, rng: np.random.Generator) -> np.ndarray:
         if shots <= 0:
@@ -210,22 +272,33 @@ class QuantumQ(QFunction):
         obs, expectations, circuit_cache = cache
         nu = self.params["nu"]
         d_var, d_enc = self.circuit.backward(circuit_cache, dq * nu)
-        lam = self.params["lam"]
+        lam, scaled = self.params["lam"], self._scaled(obs)
         if self.encoding == "arctan":
-            scaled = lam[None] * obs[:, None, :]
-            d_enc = d_enc / (1.0 + scaled**2)
+            angles = lam[None] * (scaled[:, None, :] if self.direct else self.layer_inputs(scaled))
+            d_enc = d_enc / (1.0 + angles**2)
+        if self.direct:
+            d_lam = np.einsum("bln,bn->ln", d_enc, scaled)
+        else:
+            d_lam = np.einsum("bln,bln->ln", d_enc, self.layer_inputs(scaled))
         grads = {
-            "lam": np.einsum("bln,bn->ln", d_enc, obs),
+            "lam": d_lam,
             "phi": d_var,
             "nu": np.sum(dq * expectations, axis=0),
         }
         if wrt_inputs:
-            grads["obs"] = np.einsum("bln,ln->bn", d_enc, lam)
+            per_rotation = d_enc * lam[None]  # (B, L, n): d loss / d uploaded input
+            if self.direct:
+                d_obs = per_rotation.sum(axis=1)
+            else:
+                d_obs = np.zeros((obs.shape[0], self.obs_dim + 1))
+                np.add.at(d_obs, (slice(None), self.uploads), per_rotation)
+                d_obs = d_obs[:, :-1]
+            grads["obs"] = d_obs if self.input_scale is None else d_obs * self.input_scale
         return grads
 
     def architecture(self) -> dict[str, Any]:
         c = self.circuit
-        return {
+        arch = {
             "kind": self.kind,
             "n_qubits": c.n_qubits,
             "n_layers": c.n_layers,
@@ -239,6 +312,14 @@ class QuantumQ(QFunction):
             "readout": "Q[a] = nu[a] * <prod_{q in observables[a]} Z_q>",
             "qubit_order": "qubit 0 is the most significant bit",
         }
+        if not self.direct:
+            arch["upload"] = (f"layer l uploads inputs (l mod {self._upload_groups}) * {c.n_qubits} + q on qubit q "
+                              f"(none past input {self.obs_dim - 1})")
+        return self._scale_description(arch)
+
+    @property
+    def _upload_groups(self) -> int:
+        return int(np.ceil(self.obs_dim / self.circuit.n_qubits))
 
     def lr_group(self, name: str) -> str:
         return name
@@ -255,7 +336,8 @@ class SingleQubitQ(QFunction):
 
     kind = "single_qubit"
 
-    def __init__(self, obs_dim: int, n_actions: int, n_layers: int = 5, seed: int = 0) -> None:
+    def __init__(self, obs_dim: int, n_actions: int, n_layers: int = 5, seed: int = 0,
+                 input_scale: np.ndarray | None = None) -> None:
         if n_layers < 1:
             raise ValueError(f"n_layers must be >= 1, got {n_layers}")
         self.obs_dim, self.n_actions, self.n_layers = obs_dim, n_actions, n_layers
@@ -269,6 +351,7 @@ class SingleQubitQ(QFunction):
             "phi_out": rng.uniform(0.0, np.pi, size=shapes["phi_out"]),
             "nu": np.ones(shapes["nu"]),
         }
+        self.set_input_scale(input_scale)
 
     @staticmethod
     def parameter_shapes(obs_dim: int, n_actions: int, n_layers: int) -> dict[str, tuple[int, ...]]:
@@ -278,15 +361,19 @@ class SingleQubitQ(QFunction):
     @classmethod
     def for_env(cls, env_id: str, n_layers: int | None = None, **kwargs: Any) -> SingleQubitQ:
         """The single-qubit circuit sized for ``env_id``."""
-        spec = env_spec(env_id)
-        layers = spec.n_layers if n_layers is None else n_layers
-        return cls(spec.obs_dim, spec.n_actions, layers, **kwargs)
+        return cls.for_task(preset(env_id), n_layers, **kwargs)
+
+    @classmethod
+    def for_task(cls, task: TaskSpec, n_layers: int | None = None, **kwargs: Any) -> SingleQubitQ:
+        """The single-qubit circuit sized for ``task`` (its inputs, actions, depth and scaling)."""
+        layers = task.n_layers if n_layers is None else n_layers
+        return cls(task.obs_dim, task.n_actions, layers, input_scale=task.scale_array(), **kwargs)
 
     def sampled_q_values(self, obs: np.ndarray, shots: int, rng: np.random.Generator) -> np.ndarray:
         if shots <= 0:
             return self.q_values(obs)
         obs = np.asarray(obs, dtype=float)
-        batch = self._check_obs(obs[None] if obs.ndim == 1 else obs)
+        batch = self._scaled(self._check_obs(obs[None] if obs.ndim == 1 else obs))
         exact = self.circuit.forward(self._angles(batch))[0]
         if not np.all(np.isfinite(exact)):  # lam * s overflowed: no distribution to sample from
             return exact[0] if obs.ndim == 1 else exact
@@ -304,7 +391,7 @@ class SingleQubitQ(QFunction):
         return np.concatenate([body, tail], axis=1)
 
     def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
-        obs = self._check_obs(obs)
+        obs = self._scaled(self._check_obs(obs))  # the cache keeps the scaled inputs
         expectations, cache = self.circuit.forward(self._angles(obs), keep)
         q = expectations * self.params["nu"]
         return q, ((obs, expectations, cache) if keep else None)
@@ -321,11 +408,12 @@ class SingleQubitQ(QFunction):
             "nu": np.sum(dq * expectations, axis=0),
         }
         if wrt_inputs:
-            grads["obs"] = np.einsum("bld,ld->bd", body[..., 2], self.params["lam"])
+            d_obs = np.einsum("bld,ld->bd", body[..., 2], self.params["lam"])
+            grads["obs"] = d_obs if self.input_scale is None else d_obs * self.input_scale
         return grads
 
     def architecture(self) -> dict[str, Any]:
-        return {
+        return self._scale_description({
             "kind": self.kind,
             "n_qubits": 1,
             "n_layers": self.n_layers,
@@ -335,7 +423,7 @@ class SingleQubitQ(QFunction):
             "final_gates": ["RY", "RZ"],
             "readouts": list(READOUTS[: self.n_actions]),
             "readout": "Q[a] = nu[a] * <readouts[a]>",
-        }
+        })
 
     def lr_group(self, name: str) -> str:
         return "phi" if name == "phi_out" else name
@@ -349,7 +437,8 @@ class MLPQ(QFunction):
 
     kind = "mlp"
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (5, 5), seed: int = 0) -> None:
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (5, 5), seed: int = 0,
+                 input_scale: np.ndarray | None = None) -> None:
         self.obs_dim, self.n_actions, self.hidden = obs_dim, n_actions, tuple(int(h) for h in hidden)
         rng = np.random.default_rng(seed)
         self.params = {}
@@ -357,6 +446,7 @@ class MLPQ(QFunction):
             if name.startswith("W"):
                 bound = 1.0 / np.sqrt(shape[0])  # fan-in of this layer, shared by its bias
             self.params[name] = rng.uniform(-bound, bound, size=shape)
+        self.set_input_scale(input_scale)
 
     @staticmethod
     def parameter_shapes(obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> dict[str, tuple[int, ...]]:
@@ -371,8 +461,12 @@ class MLPQ(QFunction):
     @classmethod
     def for_env(cls, env_id: str, hidden: tuple[int, ...] = (5, 5), **kwargs: Any) -> MLPQ:
         """An MLP sized for ``env_id``."""
-        spec = env_spec(env_id)
-        return cls(spec.obs_dim, spec.n_actions, hidden, **kwargs)
+        return cls.for_task(preset(env_id), hidden, **kwargs)
+
+    @classmethod
+    def for_task(cls, task: TaskSpec, hidden: tuple[int, ...] = (5, 5), **kwargs: Any) -> MLPQ:
+        """An MLP sized for ``task`` (its inputs, actions and scaling)."""
+        return cls(task.obs_dim, task.n_actions, hidden, input_scale=task.scale_array(), **kwargs)
 
     @property
     def n_linear(self) -> int:
@@ -380,7 +474,7 @@ class MLPQ(QFunction):
         return len(self.hidden) + 1
 
     def forward(self, obs: np.ndarray, keep: bool = False) -> tuple[np.ndarray, Any]:
-        x = self._check_obs(obs)
+        x = self._scaled(self._check_obs(obs))
         inputs = []
         for i in range(self.n_linear):
             inputs.append(x)
@@ -400,17 +494,17 @@ class MLPQ(QFunction):
             if i > 0:
                 delta = delta * (x > 0)
         if wrt_inputs:
-            grads["obs"] = delta
+            grads["obs"] = delta if self.input_scale is None else delta * self.input_scale
         return grads
 
     def architecture(self) -> dict[str, Any]:
-        return {
+        return self._scale_description({
             "kind": self.kind,
             "obs_dim": self.obs_dim,
             "n_actions": self.n_actions,
             "hidden": list(self.hidden),
             "activation": "relu",
-        }
+        })
 
     def lr_group(self, name: str) -> str:
         return "weights"
@@ -419,17 +513,22 @@ class MLPQ(QFunction):
 def build_qfunction(architecture: dict[str, Any], params: dict[str, np.ndarray] | None = None) -> QFunction:
     """Rebuild a Q-function from ``architecture()`` (and set ``params`` if given)."""
     kind = architecture.get("kind")
+    scale = architecture.get("input_scale")
     if kind == "quantum":
         q: QFunction = QuantumQ(
             int(architecture["n_qubits"]),
             int(architecture["n_layers"]),
             [list(map(int, o)) for o in architecture["observables"]],
             encoding=str(architecture.get("encoding", "linear")),
+            obs_dim=int(architecture.get("obs_dim", architecture["n_qubits"])),
+            input_scale=scale,
         )
     elif kind == "single_qubit":
-        q = SingleQubitQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), int(architecture["n_layers"]))
+        q = SingleQubitQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), int(architecture["n_layers"]),
+                         input_scale=scale)
     elif kind == "mlp":
-        q = MLPQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), tuple(architecture["hidden"]))
+        q = MLPQ(int(architecture["obs_dim"]), int(architecture["n_actions"]), tuple(architecture["hidden"]),
+                 input_scale=scale)
     else:
         raise ValueError(f"unknown Q-function kind {kind!r}; known: quantum, single_qubit, mlp")
     if params is not None:
@@ -440,14 +539,19 @@ def build_qfunction(architecture: dict[str, Any], params: dict[str, np.ndarray] 
     return q
 
 
-def make_qfunction(kind: str, env_id: str, seed: int = 0, n_layers: int | None = None, encoding: str = "linear") -> QFunction:
-    """A fresh Q-function of ``kind`` ("quantum", "single_qubit", "mlp") for ``env_id``."""
+def make_qfunction(kind: str, task: TaskSpec | str, seed: int = 0, n_layers: int | None = None,
+                   encoding: str | None = None, hidden: tuple[int, ...] = (5, 5)) -> QFunction:
+    """A fresh Q-function of ``kind`` ("quantum", "single_qubit", "mlp") for ``task`` (a
+    ``TaskSpec``, or a gym env id for its preset); ``n_layers``/``encoding`` override the task's.
+    """
+    if isinstance(task, str):
+        task = preset(task)
     if kind == "quantum":
-        return QuantumQ.for_env(env_id, n_layers, encoding=encoding, seed=seed)
+        return QuantumQ.for_task(task, n_layers, encoding=encoding or task.encoding, seed=seed)
     if kind == "single_qubit":
-        return SingleQubitQ.for_env(env_id, n_layers, seed=seed)
+        return SingleQubitQ.for_task(task, n_layers, seed=seed)
     if kind == "mlp":
-        return MLPQ.for_env(env_id, seed=seed)
+        return MLPQ.for_task(task, hidden, seed=seed)
     raise ValueError(f"unknown Q-function kind {kind!r}; known: quantum, single_qubit, mlp")
 
 
@@ -465,6 +569,9 @@ class QuantumEnsemble:
         first_arch = members[0].architecture()
         if any(m.architecture() != first_arch for m in members):
             raise ValueError("ensemble members must share one architecture")
+        self._input_scale = members[0].input_scale
+        # Inputs re-uploaded in groups (more inputs than qubits): each layer's inputs first.
+        self._layer_inputs = None if members[0].direct else members[0].layer_inputs
         circuit = members[0].circuit
         n_members, dim = len(members), circuit.dim
         firsts, folded = zip(*(m.circuit.serving_operators(m.params["phi"]) for m in members))
@@ -482,7 +589,7 @@ class QuantumEnsemble:
         self._arctan = members[0].encoding == "arctan"
         self._shape = (circuit.n_layers, n_members, 1, dim)
         self.obs_dim, self.n_actions = members[0].obs_dim, members[0].n_actions
-        self._kernels = circuit.kernels
+        self._kernels = circuit.kernels if self._layer_inputs is None else None
         if self._kernels is not None:  # compiled: one call per answer, gate by gate
             self._units = self._kernels.rotations(np.stack([m.params["phi"] for m in members]))
             self._readout_members = np.ascontiguousarray(self._readout.reshape(n_members, dim, -1))
@@ -491,9 +598,15 @@ class QuantumEnsemble:
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Mean Q-values ``(A,)`` of one observation ``(D,)``."""
         obs = np.asarray(obs, dtype=float)
+        if self._input_scale is not None:
+            obs = obs * self._input_scale
         if self._kernels is not None:
             return self._kernels.serve(self._units, self._lam, self._readout_members, obs, self._cz, self._arctan)
-        if self._arctan:
+        if self._layer_inputs is not None:  # (L, n) inputs of each rotation
+            angles = self._lam * self._layer_inputs(obs[None])[0]
+            angles = np.arctan(angles) if self._arctan else angles
+            exponent = (-0.5 * (angles @ self._z)).transpose(1, 0, 2)
+        elif self._arctan:
             angles = np.arctan(self._lam * obs)  # (M, L, n)
             exponent = (-0.5 * (angles @ self._z)).transpose(1, 0, 2)
         else:

@@ -91,8 +91,12 @@ class RunRecord:
         self._candidates: deque[Checkpoint] = deque(maxlen=max(1, keep_candidates))
 
     def validation(self) -> EvalResult:
-        """Greedy episodes of the learner's policy on its validation episodes."""
+        """Greedy episodes of the learner's policy on its validation episodes (a NaN return
+        for a task with no gym environment, a robot's: there is nothing to play).
+        """
         learner = self.learner
+        if learner.task.gym_env_id is None:
+            return EvalResult([float("nan")])
         return evaluate_policy(learner.act, learner.config.env_id, self.eval_episodes, learner.config.seed,
                                protocol.VALIDATION)
 
