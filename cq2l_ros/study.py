@@ -109,11 +109,17 @@ class DatasetPlan:
     env_id: str
     bag: str | None = None
     spec: Any = None
+    collect: tuple[str, ...] = ()  # else: ``cq2l collect`` flags of a bag made under ``root``
 
     def path(self, root: Path) -> Path:
         """The bag, made first if needed."""
         if self.bag is not None:
             return Path(self.bag)
+        if self.spec is None:
+            bag = root / self.name.replace("/", "-")
+            if not bag.exists():
+                _cq2l_json(["collect", "--env", self.env_id, *self.collect, "--out", str(bag)])
+            return bag
         from cq2l_ros.datasets import ensure_dataset
 
         return Path(ensure_dataset(self.spec, root))
@@ -235,12 +241,16 @@ def quick_plan(bag: str | None = None) -> StudyPlan:
     if bag is not None:
         dataset = DatasetPlan("quick", env_id, bag=bag)
     else:
-        from cq2l_ros.datasets import dataset_specs
-
-        specs = dataset_specs(env_id)
-        spec = next((s for s in specs if s.collector == "random"), specs[0])
-        spec = replace(spec, steps=QUICK["data_steps"], name=spec.name + "-quick")
-        dataset = DatasetPlan(spec.name, env_id, spec=spec)
+        try:
+            from cq2l_ros.datasets import dataset_specs
+        except ImportError:  # a random-policy bag of our own
+            dataset = DatasetPlan("cartpole/random-quick", env_id,
+                                  collect=("--policy", "random", "--steps", str(QUICK["data_steps"])))
+        else:
+            specs = dataset_specs(env_id)
+            spec = next((s for s in specs if s.collector == "random"), specs[0])
+            spec = replace(spec, steps=QUICK["data_steps"], name=spec.name + "-quick")
+            dataset = DatasetPlan(spec.name, env_id, spec=spec)
     learners = tuple(replace(lp, configs=lp.configs[: QUICK["configs"]]) for lp in LEARNERS
                      if lp.name in QUICK["learners"])
     return StudyPlan((EnvPlan(env_id, QUICK["steps"], (dataset,)),), learners, QUICK["seeds"],
@@ -268,6 +278,8 @@ def part_runs(plan: StudyPlan, part: Part, bag: str, skip: Iterable[str] = ()) -
     """Every run of ``part`` (learners in ``skip`` left out)."""
     steps = part.env.steps
     eval_every = max(1, steps // plan.eval_points)
+    while steps % eval_every:  # the last curve point (and epoch, for d3rlpy) falls on the last update
+        eval_every -= 1
     candidate_every = max(eval_every, steps // plan.candidates // eval_every * eval_every)
     skipped = set(skip)
     return [
@@ -386,10 +398,12 @@ def _train_d3rlpy(run: RunSpec, out: Path) -> list[dict[str, Any]]:
         curve.append(CurvePoint(updates, float(np.mean(returns)), float(np.std(returns)), nan, nan, nan,
                                 time.perf_counter() - started))
 
-    steps = {run.steps - k * run.candidate_every for k in range(run.candidates)}
+    # The candidates of cq2l train: the last multiples of candidate_every before the end, and the end.
+    earlier = [s for s in range(run.candidate_every, run.steps, run.candidate_every)][-(run.candidates - 1):]
     alpha = float(dict(run.config).get("alpha", 1.0))
     saved = d3rlpy_cql.train(train, n_actions, run.seed, run.steps, alpha, out, run.eval_every,
-                             {s for s in steps if s > 0}, on_epoch)
+                             {*earlier[: run.candidates - 1], run.steps} if run.candidates > 1 else {run.steps},
+                             on_epoch)
     write_curve_csv(out / "curve.csv", curve)
     by_step = {p.step: p.mean_return for p in curve}
     return [{"updates": u, "path": str(path), "validation_return": by_step[u]} for u, path in saved]

@@ -9,6 +9,9 @@ on one thread, like every other run of the study.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,19 +24,33 @@ from cq2l_ros.data.dataset import Transitions
 INSTALL = "pip install -r requirements-d3rlpy.txt (d3rlpy with torch on the CPU)"
 
 
+def _import_d3rlpy() -> Any:
+    """``d3rlpy``, imported without the notice its ``gym`` dependency prints on import."""
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        import d3rlpy
+    return d3rlpy
+
+
 def unavailable() -> str | None:
     """Why the peer cannot run here (``None`` when d3rlpy and torch import)."""
     try:
-        import d3rlpy  # noqa: F401
         import torch  # noqa: F401
+
+        _import_d3rlpy()
     except ImportError as err:
         return f"d3rlpy is not installed ({err.name}): {INSTALL}"
     return None
 
 
 def _quiet_torch() -> None:
+    """One torch thread (as every run of the study has one BLAS thread), and d3rlpy's
+    per-epoch log lines off (warnings stay).
+    """
+    import structlog
     import torch
 
+    _import_d3rlpy()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     torch.set_num_threads(1)
     try:
         torch.set_num_interop_threads(1)
@@ -70,9 +87,9 @@ def q_values_of(algo: Any, n_actions: int) -> Callable[[np.ndarray], np.ndarray]
 
 def load_q_values(path: str | Path, n_actions: int) -> Callable[[np.ndarray], np.ndarray]:
     """The Q-values of a model saved by ``train``."""
+    _quiet_torch()
     import d3rlpy
 
-    _quiet_torch()
     return q_values_of(d3rlpy.load_learnable(str(path), device="cpu:0"), n_actions)
 
 
@@ -93,10 +110,10 @@ def train(
     validation curve) and save the model at each of ``candidate_steps`` as
     ``out/candidates/d3rlpy_<updates>.d3``. Returns ``[(updates, path)]`` in order.
     """
+    _quiet_torch()
     import d3rlpy
     from d3rlpy.logging import NoopAdapterFactory
 
-    _quiet_torch()
     d3rlpy.seed(seed)
     dataset = to_mdp_dataset(data, n_actions)
     algo = d3rlpy.algos.DiscreteCQLConfig(alpha=alpha, gamma=gamma).create(device="cpu:0")
