@@ -12,5 +12,7 @@ gym_bridge_node:
 policy_node:
   ros__parameters:
     mapping_file: robot_cartpole.yaml    # a bare name: looked up in the package's config folder too
-    # disagreement_threshold: 5.0        # safe command when A and B differ by more on the greedy
-                                         # action's value (default: never); see the README for a choice
+    # disagreement_threshold: 15.0       # the safe command when A and B differ by more on the greedy
+    #   action's value (default: never). Choose it from the training data, e.g. a high percentile of
+    #   the spread over its observations (a CartPole policy trained on the bundled bag: median 1.3,
+    #   99th percentile 14 at Q about 78; on states 5x the data's: median 23).

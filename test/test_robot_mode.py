@@ -367,3 +367,24 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
     if result["stale_command_ticks"] == 0:  # every step its own answer: the served model, step by step
         policy = GreedyPolicy(second)
         assert result["returns"] == play_directly(lambda s: 2.0 * policy.act(np.asarray(s)) - 1.0, 1, seed=1)
+
+
+@pytest.mark.parametrize("env_id, joints", [("Acrobot-v1", ["shoulder", "elbow"]), ("MountainCar-v0", ["car"])])
+def test_robot_bridge_plays_the_other_tasks_as_robots(graph, env_id, joints):
+    from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+
+    driver = graph.node("driver")
+    pub = driver.create_publisher(Float64, "cmd", COMMAND_QOS)
+    states = []
+    driver.create_subscription(JointState, "joint_states", lambda m: (states.append(m), pub.publish(Float64(data=1.0))),
+                               SENSOR_QOS)
+    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", env_id=env_id, episodes=1, rate_hz=2000.0)))
+    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    env = make_env(env_id)
+    env.reset(seed=protocol.episode_seed(protocol.VALIDATION, 0, 0))
+    assert list(states[0].name) == joints
+    # Acrobot's state is (theta1, theta2, dtheta1, dtheta2), MountainCar's (position, velocity).
+    np.testing.assert_allclose(list(states[0].position) + list(states[0].velocity), env.unwrapped.state)
+    # One command, the same whatever tick applies it: the episode is the task played with it.
+    assert bridge.summary()["returns"] == play_directly(lambda s: 1.0, 1, env_id)
