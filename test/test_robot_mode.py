@@ -388,3 +388,23 @@ def test_robot_bridge_plays_the_other_tasks_as_robots(graph, env_id, joints):
     np.testing.assert_allclose(list(states[0].position) + list(states[0].velocity), env.unwrapped.state)
     # One command, the same whatever tick applies it: the episode is the task played with it.
     assert bridge.summary()["returns"] == play_directly(lambda s: 1.0, 1, env_id)
+
+
+def test_policy_survives_an_unexpected_error_on_a_mapped_topic(graph, tmp_path):
+    from cq2l_ros.learners import Learner, make_config
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    node = policy_node(graph, checkpoint=str(ckpt))
+    robot = Robot(graph)
+    assert graph.spin_until(lambda: node.count_subscribers("cmd") > 0 and robot.pub.get_subscription_count() > 0)
+    observation = node.mapping.observation
+
+    def broken(messages):
+        node.mapping.observation = observation  # once
+        raise RuntimeError("a bug in a mapping path")
+
+    node.mapping.observation = broken
+    robot.pub.publish(joint_state(robot.node))
+    assert graph.spin_until(lambda: node.callback_errors == 1, 5)
+    robot.send(graph)  # the node is still serving
+    assert node.commands == 1

@@ -130,8 +130,8 @@ class PolicyNode(Node):
                                      raw=True)
         else:
             self.command = MappedCommand(self, self.mapping)
-            self.inputs = MappedInputs(self, self.mapping, self._guarded(self.on_mapped_observation),
-                                       warn_period=self.warn_period)
+            self.inputs = MappedInputs(self, self.mapping, self.on_mapped_observation,
+                                       warn_period=self.warn_period, guard=self._guarded)
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self._guarded(self.on_model), MODEL_QOS)
         if self.checkpoint_path:

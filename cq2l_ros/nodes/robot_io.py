@@ -112,7 +112,7 @@ class MappedInputs:
     """
 
     def __init__(self, node: Node, mapping: RobotMapping, on_observation: Callable[[np.ndarray, int], None],
-                 warn_period: float = 5.0) -> None:
+                 warn_period: float = 5.0, guard: Callable[[Callable], Callable] | None = None) -> None:
         self.node, self.mapping, self.on_observation = node, mapping, on_observation
         self.warn_period = warn_period
         self.skipped: dict[str, int] = {}
@@ -125,8 +125,9 @@ class MappedInputs:
             depth = mapping.sync.queue_size
         self.on_headers = mapping.sync_on_headers
         qos = QoSProfile(depth=depth, reliability=SENSOR_QOS.reliability)
+        guard = guard or (lambda callback: callback)  # e.g. the node's: count an exception, never end the node
         for spec in mapping.inputs:
-            node.create_subscription(message_type(spec.type_name), spec.topic, self._callback(spec.topic), qos)
+            node.create_subscription(message_type(spec.type_name), spec.topic, guard(self._callback(spec.topic)), qos)
 
     def _callback(self, topic: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
