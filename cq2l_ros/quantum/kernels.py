@@ -267,8 +267,10 @@ def stacked_backward(var_stack, member_net, gates, states, cz, signs, d_expectat
     """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows of a
     ``forward`` pass, where those rows belong to ``M = len(member_net)`` networks in equal
     consecutive blocks (member ``m``: rows ``m Rb/M ..``, angles ``var_stack[member_net[m]]``):
-    ``(d_var (M, L+1, n, 3), d_enc (Rb, L, n))``. Each member's sums run over its own rows in
-    order, so one member alone gives exactly what ``backward`` gives.
+    ``(d_var (M, L+1, n, 3), d_enc (Rb, L, n))``. ``backward`` for several networks: the same
+    operations in the same order per member, so each member gets what ``backward`` gives it.
+    A function of its own rather than the body of ``backward``: as the one-member case it
+    doubled the compile of the single-run update (6 s -> 12 s cold), and only sweeps need it.
     """
     gr, gi, cos_half, sin_half = gates
     sr, si, hist_r, hist_i = states
@@ -287,7 +289,72 @@ def stacked_backward(var_stack, member_net, gates, states, cz, signs, d_expectat
     d_var = np.zeros((members, stages, n, 3))
     d_enc = np.empty((rows, stages - 1, n))
     env = np.empty((8, rows))
-    env_u = np.empty((members, 2, 2), dtype=np.complex128)
+    env_u = np.empty((2, 2), dtype=np.complex128)
+    for s in range(stages - 1, -1, -1):
+        if s < stages - 1:
+            _diagonal(lam_r, lam_i, cz)
+        if s == 0:  # the state after stage 0 is CZ times the one kept before gate (1, 0)
+            for j in range(dim):
+                for r in range(rows):
+                    psi_r[j, r], psi_i[j, r] = cz[j] * hist_r[0, 0, j, r], cz[j] * hist_i[0, 0, j, r]
+        for q in range(n - 1, -1, -1):
+            env.fill(0.0)
+            if s == 0:  # stage 0 is not kept: un-apply its gates to the product state
+                _apply_gate(psi_r, psi_i, gr[s, q], gi[s, q], n, q, True)
+                _add_environment(psi_r, psi_i, lam_r, lam_i, n, q, env)
+            else:
+                _add_environment(hist_r[s - 1, q], hist_i[s - 1, q], lam_r, lam_i, n, q, env)
+            _apply_gate(lam_r, lam_i, gr[s, q], gi[s, q], n, q, True)
+            for m in range(members):
+                env_u.fill(0.0)
+                for r in range(m * per_member, (m + 1) * per_member):
+                    e00, e01 = complex(env[0, r], env[1, r]), complex(env[2, r], env[3, r])
+                    e10, e11 = complex(env[4, r], env[5, r]), complex(env[6, r], env[7, r])
+                    if s == 0:
+                        env_u[0, 0] += e00
+                        env_u[0, 1] += e01
+                        env_u[1, 0] += e10
+                        env_u[1, 1] += e11
+                        continue
+                    m00 = complex(gr[s, q, 0, 0, r], gi[s, q, 0, 0, r])
+                    m01 = complex(gr[s, q, 0, 1, r], gi[s, q, 0, 1, r])
+                    m10 = complex(gr[s, q, 1, 0, r], gi[s, q, 1, 0, r])
+                    m11 = complex(gr[s, q, 1, 1, r], gi[s, q, 1, 1, r])
+                    # d/dtheta of M = U RX(theta): M (-i X / 2).
+                    d_enc[r, s - 1, q] = (m01 * e00 + m00 * e01 + m11 * e10 + m10 * e11).imag
+                    # Environment of U: E RX^T (RX is symmetric).
+                    c, mis = cos_half[r, s - 1, q], complex(0.0, -sin_half[r, s - 1, q])
+                    env_u[0, 0] += e00 * c + e01 * mis
+                    env_u[0, 1] += e00 * mis + e01 * c
+                    env_u[1, 0] += e10 * c + e11 * mis
+                    env_u[1, 1] += e10 * mis + e11 * c
+                _angle_gradients(var_stack[member_net[m], s, q], env_u, d_var[m, s, q])
+    return d_var, d_enc
+
+
+@nb.njit(**_JIT)
+def backward(var_angles, gates, states, cz, signs, d_expectations):
+    """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows
+    (``d_expectations`` is ``(Rb, A)``; all of them of network 0) from what ``forward``
+    returned: ``(d_var (L+1, n, 3), d_enc (Rb, L, n))``.
+    """
+    gr, gi, cos_half, sin_half = gates
+    sr, si, hist_r, hist_i = states
+    rows = d_expectations.shape[0]
+    stages, n, dim, count = gr.shape[0], gr.shape[1], sr.shape[0], signs.shape[1]
+    # The gate arrays hold more rows than are differentiated: loops run over the state's rows.
+    lam_r, lam_i = np.empty((dim, rows)), np.empty((dim, rows))
+    psi_r, psi_i = np.empty((dim, rows)), np.empty((dim, rows))
+    for j in range(dim):
+        for r in range(rows):
+            w = 0.0
+            for a in range(count):
+                w += signs[j, a] * d_expectations[r, a]
+            lam_r[j, r], lam_i[j, r] = w * sr[j, r], w * si[j, r]
+    d_var = np.zeros((stages, n, 3))
+    d_enc = np.empty((rows, stages - 1, n))
+    env = np.empty((8, rows))
+    env_u = np.empty((2, 2), dtype=np.complex128)
     for s in range(stages - 1, -1, -1):
         if s < stages - 1:
             _diagonal(lam_r, lam_i, cz)
@@ -305,14 +372,13 @@ def stacked_backward(var_stack, member_net, gates, states, cz, signs, d_expectat
             _apply_gate(lam_r, lam_i, gr[s, q], gi[s, q], n, q, True)
             env_u.fill(0.0)
             for r in range(rows):
-                m = r // per_member
                 e00, e01 = complex(env[0, r], env[1, r]), complex(env[2, r], env[3, r])
                 e10, e11 = complex(env[4, r], env[5, r]), complex(env[6, r], env[7, r])
                 if s == 0:
-                    env_u[m, 0, 0] += e00
-                    env_u[m, 0, 1] += e01
-                    env_u[m, 1, 0] += e10
-                    env_u[m, 1, 1] += e11
+                    env_u[0, 0] += e00
+                    env_u[0, 1] += e01
+                    env_u[1, 0] += e10
+                    env_u[1, 1] += e11
                     continue
                 m00 = complex(gr[s, q, 0, 0, r], gi[s, q, 0, 0, r])
                 m01 = complex(gr[s, q, 0, 1, r], gi[s, q, 0, 1, r])
@@ -322,25 +388,12 @@ def stacked_backward(var_stack, member_net, gates, states, cz, signs, d_expectat
                 d_enc[r, s - 1, q] = (m01 * e00 + m00 * e01 + m11 * e10 + m10 * e11).imag
                 # Environment of U: E RX^T (RX is symmetric).
                 c, mis = cos_half[r, s - 1, q], complex(0.0, -sin_half[r, s - 1, q])
-                env_u[m, 0, 0] += e00 * c + e01 * mis
-                env_u[m, 0, 1] += e00 * mis + e01 * c
-                env_u[m, 1, 0] += e10 * c + e11 * mis
-                env_u[m, 1, 1] += e10 * mis + e11 * c
-            for m in range(members):
-                _angle_gradients(var_stack[member_net[m], s, q], env_u[m], d_var[m, s, q])
+                env_u[0, 0] += e00 * c + e01 * mis
+                env_u[0, 1] += e00 * mis + e01 * c
+                env_u[1, 0] += e10 * c + e11 * mis
+                env_u[1, 1] += e10 * mis + e11 * c
+            _angle_gradients(var_angles[s, q], env_u, d_var[s, q])
     return d_var, d_enc
-
-
-@nb.njit(**_JIT)
-def backward(var_angles, gates, states, cz, signs, d_expectations):
-    """Gradients of ``sum(d_expectations * expectations)`` over the first ``Rb`` rows
-    (``d_expectations`` is ``(Rb, A)``; all of them of network 0) from what ``forward``
-    returned: ``(d_var (L+1, n, 3), d_enc (Rb, L, n))``.
-    """
-    stack = np.empty((1,) + var_angles.shape)
-    stack[0] = var_angles
-    d_var, d_enc = stacked_backward(stack, np.zeros(1, dtype=np.int64), gates, states, cz, signs, d_expectations)
-    return d_var[0], d_enc
 
 
 @nb.njit(**_JIT)
@@ -375,10 +428,20 @@ def input_gradients(d_enc, lam, obs, arctan):
     """Chain rule from encoding angles to ``lam`` (summed) and to the inputs: ``(d_lam (L, n),
     d_obs (Rb, n))``; ``d_enc`` is rescaled in place by arctan' for the arctan encoding.
     """
-    stack = np.empty((1,) + lam.shape)
-    stack[0] = lam
-    d_lam, d_obs = stacked_input_gradients(d_enc, stack, np.zeros(1, dtype=np.int64), obs, arctan)
-    return d_lam[0], d_obs
+    rows, layers, n = d_enc.shape
+    d_lam = np.zeros((layers, n))
+    d_obs = np.zeros((rows, n))
+    for r in range(rows):
+        for layer in range(layers):
+            for q in range(n):
+                g = d_enc[r, layer, q]
+                if arctan:
+                    t = lam[layer, q] * obs[r, q]
+                    g = g / (1.0 + t * t)
+                    d_enc[r, layer, q] = g
+                d_lam[layer, q] += g * obs[r, q]
+                d_obs[r, q] += g * lam[layer, q]
+    return d_lam, d_obs
 
 
 @nb.njit(**_JIT)
