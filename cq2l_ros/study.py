@@ -214,8 +214,21 @@ def _env_steps_and_flags(env_id: str) -> tuple[int, tuple[str, ...]]:
 
 
 def _dataset_plans(env_id: str) -> tuple[DatasetPlan, ...]:
-    from cq2l_ros.datasets import dataset_specs
-
+    """The environment's datasets (``datasets.dataset_specs``); where that module is missing,
+    stand-ins ``cq2l collect`` makes: random, and the d3rlpy recipe (DQN, epsilon 0.3; the
+    energy heuristic for MountainCar) on three behaviour seeds, 100,000 steps each.
+    """
+    try:
+        from cq2l_ros.datasets import dataset_specs
+    except ImportError:
+        short = env_id.split("-")[0].lower()
+        steps = ("--steps", "100000")
+        plans = [DatasetPlan(f"{short}/random", env_id, collect=("--policy", "random", *steps))]
+        for seed in (1, 2, 3):
+            policy = ("--policy", "energy") if env_id == "MountainCar-v0" else ("--policy", "dqn", "--epsilon", "0.3")
+            name = f"{short}/{policy[1]}-s{seed}"
+            plans.append(DatasetPlan(name, env_id, collect=(*policy, "--seed", str(seed), *steps)))
+        return tuple(plans)
     return tuple(DatasetPlan(spec.name, env_id, spec=spec) for spec in dataset_specs(env_id))
 
 
@@ -366,12 +379,26 @@ def _read_curve(path: Path) -> dict[int, float]:
         return {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(handle)}
 
 
-def _train_cq2l(run: RunSpec, out: Path) -> list[dict[str, Any]]:
-    flags = [part for pair in run.config for part in pair]
-    _cq2l_json(["train", run.bag, "--env", run.env_id, *run.base_flags, *flags, "--learner", run.learner,
-                "--seed", str(run.seed), "--steps", str(run.steps), "--eval-every", str(run.eval_every),
-                "--eval-episodes", str(run.eval_episodes), "--checkpoint-every", str(run.candidate_every),
-                "--candidates", str(run.candidates), "--select", "fqe", "--out", str(out)])
+def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
+    """``(common, own)``: the ``cq2l train`` flags a run shares with its part (environment,
+    length, evaluations, candidates, ``--select fqe``) and its own (learner, seed, configuration,
+    which come later and so win over the environment's flags).
+    """
+    common = ["--env", run.env_id, *run.base_flags, "--steps", str(run.steps), "--eval-every", str(run.eval_every),
+              "--eval-episodes", str(run.eval_episodes), "--checkpoint-every", str(run.candidate_every),
+              "--candidates", str(run.candidates), "--select", "fqe"]
+    return common, {"--learner": run.learner, "--seed": str(run.seed), **dict(run.config)}
+
+
+def _train_cq2l(run: RunSpec, out: Path) -> None:
+    common, own = train_flags(run)
+    _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair), "--out", str(out)])
+
+
+def _cq2l_candidates(out: Path) -> list[dict[str, Any]]:
+    """The candidates of a finished ``cq2l train --select fqe`` run in ``out``, with their FQE
+    scores and validation returns (the curve's point at their update).
+    """
     from cq2l_ros.cli import CANDIDATES_DIR, SELECTION_NAME
 
     selection = json.loads((out / SELECTION_NAME).read_text())
@@ -413,15 +440,27 @@ def tune_run(run: RunSpec, workdir: Path) -> dict[str, Any]:
     """Train one run and score its candidates offline; writes and returns ``run.json``
     (skipped, and read back, when it exists). Reads validation episodes only.
     """
-    from cq2l_ros.envs import env_spec
-    from cq2l_ros.selection import held_out_td, score
-
     out = workdir / run.folder
     done = out / "run.json"
     if done.exists():
         return json.loads(done.read_text())
     started = time.perf_counter()
-    candidates = _train_cq2l(run, out) if run.kind == "cq2l" else _train_d3rlpy(run, out)
+    if run.kind == "cq2l":
+        _train_cq2l(run, out)
+        candidates = _cq2l_candidates(out)
+    else:
+        candidates = _train_d3rlpy(run, out)
+    return score_run(run, workdir, candidates, time.perf_counter() - started)
+
+
+def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], train_seconds: float) -> dict[str, Any]:
+    """Score a trained run's candidates by the held-out TD error (and FQE where the training
+    path did not), write ``run.json`` and return it.
+    """
+    from cq2l_ros.envs import env_spec
+    from cq2l_ros.selection import held_out_td, score
+
+    started = time.perf_counter()
     _, held_out = _split_data(run.bag, run.env_id)
     n_actions = env_spec(run.env_id).n_actions
     gamma = 0.99
@@ -433,18 +472,55 @@ def tune_run(run: RunSpec, workdir: Path) -> dict[str, Any]:
             cand["fqe"] = score(q_values, held_out, "fqe", gamma)
     record = {"part": run.part, "env_id": run.env_id, "dataset": run.dataset, "learner": run.learner,
               "config": config_label(run.config), "seed": run.seed, "steps": run.steps, "folder": run.folder,
-              "candidates": candidates, "wall_seconds": round(time.perf_counter() - started, 2)}
-    write_atomic(done, json.dumps(record, indent=2) + "\n")
+              "candidates": candidates, "wall_seconds": round(train_seconds + time.perf_counter() - started, 2)}
+    write_atomic(workdir / run.folder / "run.json", json.dumps(record, indent=2) + "\n")
     return record
 
 
-def _tune_task(task: tuple[RunSpec, str]) -> dict[str, Any]:
-    run, workdir = task
-    return tune_run(run, Path(workdir))
+def tune_group(runs: Sequence[RunSpec], workdir: Path) -> list[dict[str, Any]]:
+    """Train ``runs`` (one part, circuits of one shape) as one vectorised group
+    (``sweep.run_group``: each member ends as its ``cq2l train`` run), then score each.
+    """
+    from cq2l_ros.sweep import Member, run_group
+
+    started = time.perf_counter()
+    common, _ = train_flags(runs[0])
+    members = [Member(run.folder, train_flags(run)[1]) for run in runs]
+    outcomes = run_group(members, [runs[0].bag], common, workdir).get("members", {})
+    failed = [f"{name}: {o.get('error')}" for name, o in outcomes.items() if o.get("status") != "ok"]
+    if failed or len(outcomes) != len(runs):
+        raise RuntimeError(f"vectorised group failed: {failed[0] if failed else 'members missing'}")
+    share = (time.perf_counter() - started) / len(runs)
+    return [score_run(run, workdir, _cq2l_candidates(workdir / run.folder), share) for run in runs]
 
 
-def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict]:
-    """Phase 1 for ``runs``, ``jobs`` at a time (in this process with 1); progress on ``log``."""
+def _stack_groups(runs: Sequence[RunSpec], jobs: int) -> tuple[list[list[RunSpec]], list[RunSpec]]:
+    """``(groups, alone)``: ``sweep.vectorised_groups`` of the ``cq2l train`` runs (one part's)."""
+    from cq2l_ros.sweep import Member, vectorised_groups
+
+    stackable = [r for r in runs if r.kind == "cq2l"]
+    alone = [r for r in runs if r.kind != "cq2l"]
+    if not stackable:
+        return [], alone
+    by_name = {r.folder: r for r in stackable}
+    common, _ = train_flags(stackable[0])
+    members = [Member(r.folder, train_flags(r)[1]) for r in stackable]
+    groups, single = vectorised_groups(members, [stackable[0].bag], common, Path("."), jobs)
+    return [[by_name[m.name] for m in g] for g in groups], alone + [by_name[m.name] for m in single]
+
+
+def _tune_task(task: tuple[tuple[RunSpec, ...], str]) -> list[dict[str, Any]]:
+    runs, workdir = task
+    if len(runs) == 1:
+        return [tune_run(runs[0], Path(workdir))]
+    return tune_group(runs, Path(workdir))
+
+
+def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[str], None] = print,
+         vectorise: bool = False) -> list[dict]:
+    """Phase 1 for ``runs``, ``jobs`` at a time (in this process with 1); progress on ``log``.
+    With ``vectorise``, runs whose circuits share a shape train as vectorised groups.
+    """
     records: list[dict] = []
     todo = [r for r in runs if not (workdir / r.folder / "run.json").exists()]
     for r in runs:
@@ -461,14 +537,20 @@ def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[s
         log(f"  [{done}/{len(todo)}] {record['learner']} {record['config']} seed {record['seed']}: "
             f"{record['wall_seconds']:.0f}s; elapsed {elapsed:.0f}s, eta {eta:.0f}s")
 
+    groups, alone = _stack_groups(todo, jobs) if vectorise else ([], list(todo))
+    units = [tuple(g) for g in groups] + [(run,) for run in alone]
+    if groups:
+        log(f"  vectorised: {sum(map(len, groups))} runs in {len(groups)} group(s), {len(alone)} alone")
     if jobs <= 1:
-        for run in todo:
-            finished(tune_run(run, workdir))
-    elif todo:
+        for unit in units:
+            for record in _tune_task((unit, str(workdir))):
+                finished(record)
+    elif units:
         with ProcessPoolExecutor(jobs) as pool:
-            futures = [pool.submit(_tune_task, (run, str(workdir))) for run in todo]
+            futures = [pool.submit(_tune_task, (unit, str(workdir))) for unit in units]
             for future in as_completed(futures):
-                finished(future.result())
+                for record in future.result():
+                    finished(record)
     return records
 
 
@@ -548,8 +630,11 @@ def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file:
 # ---- a part, end to end -----------------------------------------------------------------
 
 
-def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Callable[[str], None] = print) -> dict:
-    """Tune, choose, test one part; writes ``parts/<part>/manifest.json`` and returns it."""
+def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Callable[[str], None] = print,
+             vectorise: bool = True) -> dict:
+    """Tune (circuits of one shape as vectorised groups unless ``vectorise`` is false), choose,
+    test one part; writes ``parts/<part>/manifest.json`` and returns it.
+    """
     folder = workdir / "parts" / part.name
     manifest_path = folder / "manifest.json"
     started = time.perf_counter()
@@ -558,7 +643,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
         log(f"  skipping learner {name}: {reason}")
     bag = str(part.dataset.path(workdir / "datasets"))
     runs = part_runs(plan, part, bag, skip)
-    records = tune(runs, workdir, jobs, log)
+    records = tune(runs, workdir, jobs, log, vectorise)
     configs = {lp.name: [config_label(c) for c in lp.configs] for lp in plan.learners}
     choices = choose(records, configs)
     write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode
@@ -908,51 +993,74 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
 # ---- estimate ---------------------------------------------------------------------------
 
 
-def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: int = 300,
+def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, int] = (200, 600),
              log: Callable[[str], None] = print) -> list[dict]:
-    """Measure each learner's cost per update, per validation evaluation and per test
-    evaluation on each environment's first dataset (a short real run), and extrapolate each
-    part's wall time at ``jobs`` runs at a time. Returns one row per part.
+    """Measure, per environment and learner, on a small random-policy bag: the cost of an
+    update (two short real runs, their difference), of a greedy step one episode at a time (the
+    validation curve) and batched (the test phase), and of FQE on a held-out set of the size a
+    100,000-step dataset holds out. Extrapolate each part at ``jobs`` runs at a time, with every
+    episode at the task's step limit (an upper bound). One row per part.
     """
     import tempfile
 
-    rows = []
+    import numpy as np
+
+    from cq2l_ros.envs import env_spec
+    from cq2l_ros.selection import score
+
     skip = unavailable_learners(plan)
-    per_env: dict[str, dict[str, float]] = {}
+    learners = [lp for lp in plan.learners if lp.name not in skip]
+    per_env: dict[str, dict[str, dict[str, float]]] = {}
     for env in plan.envs:
-        part = Part(env, env.datasets[0])
-        bag = str(part.dataset.path(workdir / "datasets"))
-        costs: dict[str, float] = {}
-        for lp in plan.learners:
-            if lp.name in skip:
-                continue
-            probe_plan = replace(plan, seeds=(0,), eval_points=2, candidates=2, test_episodes=10)
-            probe_env = replace(env, steps=probe_steps)
-            run = next(r for r in part_runs(probe_plan, Part(probe_env, part.dataset), bag)
-                       if r.learner == lp.name and r.config == lp.configs[0])
+        spec = env_spec(env.env_id)
+        probe = DatasetPlan(f"probe-{env.env_id}", env.env_id, collect=("--policy", "random", "--steps", "5000"))
+        bag = str(probe.path(workdir / "datasets"))
+        train, held_out = _split_data(bag, env.env_id)
+        reps = max(1, round(0.1 * 100_000 / len(held_out)))
+        big_held_out = type(held_out).concatenate([held_out] * reps)
+        costs: dict[str, dict[str, float]] = {}
+        for lp in learners:
+            seconds = []
             with tempfile.TemporaryDirectory() as tmp:
+                for steps in probe_steps:
+                    probe_plan = replace(plan, seeds=(0,), eval_points=1, candidates=1, eval_episodes=1)
+                    run = next(r for r in part_runs(probe_plan, Part(replace(env, steps=steps), probe), bag)
+                               if r.learner == lp.name and r.config == lp.configs[0])
+                    t0 = time.perf_counter()
+                    record = tune_run(run, Path(tmp) / str(steps))
+                    seconds.append(time.perf_counter() - t0)
+                q_values = candidate_q_values(record["candidates"][-1]["path"], spec.n_actions)
                 t0 = time.perf_counter()
-                record = tune_run(run, Path(tmp))
-                tune_s = time.perf_counter() - t0
+                score(q_values, big_held_out, "fqe", 0.99)
+                fqe_s = time.perf_counter() - t0
+                obs = train.obs[:64]
                 t0 = time.perf_counter()
-                path = record["candidates"][-1]["path"]
-                _test_task((path, env.env_id, 0, 10))
-                test_s = (time.perf_counter() - t0) / 10  # per episode (an untrained policy: short episodes)
-            # Probe: probe_steps updates, 2 validation evaluations, 2 candidates scored. Scale the
-            # update share to the real length; evaluations scale with episode length, which a
-            # trained policy makes longer, so the probe's figure is a lower bound there.
-            costs[lp.name] = tune_s * env.steps / probe_steps
-            costs[lp.name + ":test"] = test_s
-            log(f"  probe {env.env_id} {lp.name}: {tune_s:.1f}s for {probe_steps} updates -> "
-                f"~{costs[lp.name]:.0f}s per {env.steps}-update run")
+                for row in obs:
+                    q_values(row[None, :])
+                single = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                q_values(np.repeat(obs, 2, axis=0)[:100])
+                batched = time.perf_counter() - t0
+            update_s = max(0.0, (seconds[1] - seconds[0]) / (probe_steps[1] - probe_steps[0]))
+            costs[lp.name] = {"update_s": update_s, "fqe_s": fqe_s, "step_s": single / len(obs) + 2e-5,
+                              "batch_step_s": batched / 100 + 2e-5}  # + a gymnasium step
+            log(f"  {env.env_id} {lp.name}: {update_s * 1e3:.2f} ms/update, FQE {fqe_s:.1f}s on "
+                f"{len(big_held_out)} held-out transitions, greedy step {costs[lp.name]['step_s'] * 1e6:.0f} us "
+                f"(batched {costs[lp.name]['batch_step_s'] * 1e6:.0f} us)")
         per_env[env.env_id] = costs
+    rows = []
     for part in plan.parts():
-        costs = per_env[part.env.env_id]
-        learners = [lp for lp in plan.learners if lp.name not in skip]
-        runs = sum(len(lp.configs) * len(plan.seeds) for lp in learners)
-        run_s = sum(costs[lp.name] * len(lp.configs) * len(plan.seeds) for lp in learners)
-        test_s = sum(costs[lp.name + ":test"] * len(lp.configs) * len(plan.seeds) * plan.candidates
-                     * plan.test_episodes for lp in learners)
+        horizon = env_spec(part.env.env_id).max_episode_steps
+        run_s = test_s = 0.0
+        runs = 0
+        for lp in learners:
+            c = per_env[part.env.env_id][lp.name]
+            n = len(lp.configs) * len(plan.seeds)
+            runs += n
+            one = (part.env.steps * c["update_s"] + plan.candidates * c["fqe_s"]
+                   + (plan.eval_points + 1) * plan.eval_episodes * horizon * c["step_s"])
+            run_s += n * one
+            test_s += n * plan.candidates * plan.test_episodes * horizon * c["batch_step_s"]
         wall = (run_s + test_s) / max(1, min(jobs, 2))
         rows.append({"part": part.name, "runs": runs, "run_cpu_s": round(run_s), "test_cpu_s": round(test_s),
                      "wall_s": round(wall), "jobs": jobs})
@@ -985,6 +1093,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    "runs/reproduce_quick)")
     p.add_argument("--out", help="CSV, figures and README (default docs/results; --quick: WORKDIR/results)")
     p.add_argument("--no-figures", action="store_true", help="write the CSVs and README only")
+    p.add_argument("--no-vectorise", action="store_true", help="train every run alone (default: circuits of one "
+                   "shape train as vectorised groups, as cq2l sweep --vectorise)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the results from the finished parts")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_reproduce)
@@ -1042,7 +1152,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if not args.report_only:
         for i, part in enumerate(parts, 1):
             log(f"part {i}/{len(parts)}: {part.name}")
-            run_part(plan, part, workdir, args.jobs, log)
+            # The smoke run's runs are too short for stacking to pay for its set-up.
+            run_part(plan, part, workdir, args.jobs, log, not (args.no_vectorise or args.quick))
     names = [p.name for p in parts] if args.quick else finished_parts(workdir)
     result = write_results(workdir, out, names, not args.no_figures, log)
     result["wall_seconds"] = round(time.perf_counter() - started, 1)

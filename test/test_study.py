@@ -64,7 +64,7 @@ def tuned(tmp_path_factory: pytest.TempPathFactory):
         # FQE's budget is the study's own business; a few backups keep this test fast.
         monkeypatch.setattr(selection, "FQEConfig", partial(selection.FQEConfig, iterations=10))
         runs = study.part_runs(plan, part, part.dataset.bag)
-        records = study.tune(runs, root / "work", jobs=1, log=lambda _m: None)
+        records = study.tune(runs, root / "work", jobs=1, log=lambda _m: None, vectorise=True)
         configs = {lp.name: [study.config_label(c) for c in lp.configs] for lp in plan.learners}
         choices = study.choose(records, configs)
         asked_while_choosing = list(asked)
