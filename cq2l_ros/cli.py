@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from cq2l_ros.envs import DEFAULT_ENV, ENVS
 from cq2l_ros.protocol import HOLDOUT_FRACTION
+from cq2l_ros.task import preset
 
 if TYPE_CHECKING:
     from cq2l_ros.learners import LearnerConfig
@@ -64,6 +65,40 @@ def _env_arg(parser: argparse.ArgumentParser, default: str | None = DEFAULT_ENV)
     )
 
 
+def _task_args(parser: argparse.ArgumentParser) -> None:
+    """The flags naming a task other than the gym presets (``task.TaskSpec``)."""
+    parser.add_argument("--task", metavar="FILE", help="task file (YAML: obs_dim, n_actions and optionally the "
+                        "circuit and input scaling; see cq2l_ros/task.py), for data of your own robot (default: the "
+                        "bag metadata's task, else --env)")
+    parser.add_argument("--obs-dim", type=int, help="observation length of a bag that names no task (with --n-actions; "
+                        "the circuit and input scaling are derived)")
+    parser.add_argument("--n-actions", type=int, help="number of actions of a bag that names no task (with --obs-dim)")
+
+
+def task_from_args(args: argparse.Namespace, metadata: dict[str, Any] | None = None, source: str = "data"):
+    """The task of ``--task``, ``--obs-dim``/``--n-actions`` or ``--env``, else of the data's
+    ``metadata``; ``None`` when no flag names one and no metadata is given. ``CliError`` otherwise.
+    """
+    from cq2l_ros.task import TaskError, resolve_task
+
+    task_file = getattr(args, "task", None)
+    obs_dim, n_actions = getattr(args, "obs_dim", None), getattr(args, "n_actions", None)
+    given = [flag for flag, value in (("--task", task_file), ("--env", getattr(args, "env", None)),
+                                      ("--obs-dim/--n-actions", obs_dim if obs_dim is not None else n_actions))
+             if value is not None]
+    if len(given) > 1:
+        raise CliError(f"give one of {', '.join(given)}, not several")
+    if not given and metadata is None:
+        return None
+    try:
+        return resolve_task(task_file, getattr(args, "env", None), obs_dim, n_actions, metadata, source)
+    except TaskError as err:
+        if not given:
+            raise CliError(f"{source}: the bag names no task (foreign bag?): pass --task FILE, or --obs-dim and "
+                           f"--n-actions, or --env for a gym task") from None
+        raise CliError(str(err)) from None
+
+
 # ---- collect ------------------------------------------------------------------------
 
 
@@ -93,6 +128,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     except ValueError as err:  # includes CheckpointError
         raise CliError(str(err)) from None
     meta = made.metadata
+    meta.setdefault("task", preset(args.env).to_dict())  # the bag-metadata task: trainers need no --env
     write_bag(out, made.transitions, args.storage, meta, args.rows_per_message, made.times_ns)
     if args.save_agent and made.expert is not None:
         made.expert.save(args.save_agent)
@@ -119,25 +155,28 @@ def _parse_range(text: str, what: str) -> tuple[int, int]:
 
 
 def load_dataset(args: argparse.Namespace):
-    """Bags or Minari datasets -> (transitions, env_id, description) honouring the subset options."""
+    """Bags or Minari datasets -> (transitions, task name, description) honouring the subset
+    options; the task itself (flags first, else the first bag's metadata) is left in
+    ``args.resolved_task`` for ``train_config``.
+    """
     from cq2l_ros.data.bags import BagError
     from cq2l_ros.data.minari_io import read_datasets
-    from cq2l_ros.envs import env_spec
 
-    env_id = args.env
-    obs_dim = env_spec(env_id).obs_dim if env_id else None
-    n_actions = env_spec(env_id).n_actions if env_id else None
+    task = task_from_args(args)
     try:
-        contents = read_datasets(args.bags, obs_dim, n_actions)
+        contents = read_datasets(args.bags, task.obs_dim if task else None, task.n_actions if task else None)
     except BagError as err:
         raise CliError(str(err)) from None
-    if env_id is None:
-        env_id = contents.metadata.get("env_id")
-        if env_id not in ENVS:
-            raise CliError(f"{args.bags[0]}: bag metadata names no known environment; pass --env")
-        spec = env_spec(env_id)
-        if contents.transitions.obs_dim != spec.obs_dim:
-            raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit {env_id}")
+    if task is None:
+        task = task_from_args(args, contents.metadata, str(args.bags[0]))
+        if contents.transitions.obs_dim != task.obs_dim:
+            raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the task "
+                           f"{task.name} ({task.obs_dim} inputs)")
+        actions = contents.transitions.actions
+        if len(actions) and int(actions.max()) >= task.n_actions:
+            raise CliError(f"{args.bags[0]}: action {int(actions.max())} is out of range for the task {task.name} "
+                           f"({task.n_actions} actions)")
+    args.resolved_task = task
     data = contents.transitions
     described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
     try:
@@ -156,13 +195,14 @@ def load_dataset(args: argparse.Namespace):
             described += f", transitions {start}:{stop}"
     except ValueError as err:
         raise CliError(str(err)) from None
-    return data, env_id, described
+    return data, task.name, described
 
 
 def _add_dataset_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bags", nargs="+", help="rosbag2 bag directories or .mcap/.db3 files, or Minari datasets "
                         "(minari:ID or a dataset folder)")
     _env_arg(parser, None)
+    _task_args(parser)
     parser.add_argument("--episodes", type=int, help="train on the first K episodes only")
     parser.add_argument("--episode-range", help="train on episodes START:STOP only")
     parser.add_argument("--window", help="train on transitions START:STOP only")
@@ -175,7 +215,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     data, env_id, described = load_dataset(args)
     returns = data.episode_returns()
     info = {
-        "env_id": env_id, "transitions": len(data), "episodes": len(returns),
+        "env_id": env_id, "task": args.resolved_task.to_dict(), "transitions": len(data), "episodes": len(returns),
         "mean_return": float(np.mean(returns)), "max_return": float(np.max(returns)),
         "min_return": float(np.min(returns)),
     }
@@ -221,11 +261,14 @@ def learner_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def train_config(args: argparse.Namespace, env_id: str) -> LearnerConfig:
     """The ``LearnerConfig`` of a new ``cq2l train`` run: the preset, the flags given, and the
-    learning-rate schedule ending at ``--steps``.
+    learning-rate schedule ending at ``--steps``, for the task of ``load_dataset`` (or of the
+    task flags, or the preset ``env_id``).
     """
-    from cq2l_ros.learners import make_config
+    from cq2l_ros.learners import make_config, task_settings
 
-    return make_config(args.learner, **learner_overrides(args), env_id=env_id, schedule_steps=args.steps)
+    task = getattr(args, "resolved_task", None) or task_from_args(args) or preset(env_id)
+    overrides = {**learner_overrides(args), **task_settings(task, args.encoding)}
+    return make_config(args.learner, **overrides, schedule_steps=args.steps)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -270,8 +313,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             learner, changes = Learner.resume(checkpoint, {**learner_overrides(args), "schedule_steps": args.steps})
         except (CheckpointError, ValueError) as err:
             raise CliError(f"cannot resume: {err}") from None
-        if learner.config.env_id != env_id:
-            raise CliError(f"cannot resume: {ckpt_path} was trained on {learner.config.env_id}, data is {env_id}")
+        trained, wanted = learner.config.task_spec(), args.resolved_task
+        if (trained.name, trained.obs_dim, trained.n_actions) != (wanted.name, wanted.obs_dim, wanted.n_actions):
+            raise CliError(f"cannot resume: {ckpt_path} was trained on {trained.name} ({trained.obs_dim} inputs, "
+                           f"{trained.n_actions} actions), data is {wanted.name} ({wanted.obs_dim}, {wanted.n_actions})")
         for change in changes:
             print(f"cq2l train: resume: {change}", file=sys.stderr)
     else:
@@ -282,7 +327,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     bar = Progress(f"train {args.learner} {env_id}", args.steps, not args.quiet)
 
     def progress(done: int, total: int, point) -> None:
-        extra = f"return {point.mean_return:.1f}" if point is not None else ""
+        extra = f"return {point.mean_return:.1f}" if point is not None and point.mean_return == point.mean_return else ""
         bar.update(done, extra)
 
     meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner,
@@ -310,24 +355,28 @@ def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described
     by_updates = {int(c.metadata["updates"]): c for c in earlier + result.candidates}  # this run's win a tie
     candidates = [by_updates[u] for u in sorted(by_updates)][-args.candidates:]
     selection = _select(args, out, candidates, held_out, learner) if held_out is not None else None
+    playable = learner.task.gym_env_id is not None  # a robot task has no environment to evaluate in
     summary = {
         "learner": args.learner, "env_id": env_id, "seed": learner.config.seed, "updates": learner.updates,
         "alpha": learner.config.alpha, "parameters": learner.networks[learner.policy_names[0]].num_parameters,
-        "final_mean_return": result.final.mean, "final_std_return": result.final.std,
+        "final_mean_return": result.final.mean if playable else None,
+        "final_std_return": result.final.std if playable else None,
         "train_seconds": round(result.train_seconds, 2), "wall_seconds": round(result.wall_seconds, 2),
         "checkpoint": str(ckpt_path), "curve": str(out / "curve.csv"), "dataset": described,
         "changed_on_resume": changes, "evaluation_split": "validation", "select": args.select,
     }
-    text = (f"{args.learner} on {env_id} ({described}): {learner.updates} updates, final validation return "
-            f"{result.final.mean:.1f} +- {result.final.std:.1f}; train {result.train_seconds:.1f}s, "
-            f"wall {result.wall_seconds:.1f}s; checkpoint {ckpt_path}")
+    returns = (f"final validation return {result.final.mean:.1f} +- {result.final.std:.1f}" if playable
+               else "no gym environment to evaluate in")
+    text = (f"{args.learner} on {env_id} ({described}): {learner.updates} updates, {returns}; "
+            f"train {result.train_seconds:.1f}s, wall {result.wall_seconds:.1f}s; checkpoint {ckpt_path}")
     if selection is not None:
         summary.update({"selected": selection["path"], "selected_updates": selection["selected_updates"],
                         "selected_score": selection["selected_score"],
                         "selected_validation_return": selection["selected_validation_return"],
                         "selection": str(out / SELECTION_NAME)})
-        text += (f"; {args.select} selected the policy at {selection['selected_updates']} updates "
-                 f"(validation return {selection['selected_validation_return']:.1f}): {selection['path']}")
+        score = selection["selected_validation_return"]
+        text += (f"; {args.select} selected the policy at {selection['selected_updates']} updates"
+                 + (f" (validation return {score:.1f})" if score is not None else "") + f": {selection['path']}")
     return summary, text
 
 
@@ -385,12 +434,13 @@ def _select(args: argparse.Namespace, out: Path, candidates: list, held_out, lea
     selected.metadata["selection"] = {"criterion": args.select, "score": chosen.score}
     path = selected.save(out / SELECTED_NAME)
     policy = GreedyPolicy(selected)
-    validation = evaluate_policy(lambda o: int(policy.act(o)), learner.config.env_id, args.eval_episodes,
-                                 learner.config.seed)
+    env_id = learner.task.gym_env_id  # None for a robot task: nothing to play
+    validation = (evaluate_policy(lambda o: int(policy.act(o)), env_id, args.eval_episodes, learner.config.seed)
+                  if env_id is not None else None)
     report = {"criterion": args.select, "held_out_episodes": len(held_out.episode_bounds()),
               "held_out_transitions": len(held_out), "holdout_fraction": args.holdout, "candidates": rows,
               "selected_updates": rows[chosen.index]["updates"], "selected_score": chosen.score,
-              "selected_validation_return": validation.mean, "path": str(path)}
+              "selected_validation_return": validation.mean if validation is not None else None, "path": str(path)}
     write_atomic(out / SELECTION_NAME, json.dumps(report, indent=2) + "\n")
     return report
 
@@ -448,8 +498,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     members = grid(sweep_axes(args))
     common = ["--steps", str(args.steps), "--eval-every", str(args.eval_every), "--eval-episodes",
               str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every), "--select", args.select]
-    for flag, value in (("--env", args.env), ("--episodes", args.episodes), ("--episode-range", args.episode_range),
-                        ("--window", args.window)):
+    for flag, value in (("--env", args.env), ("--task", args.task), ("--obs-dim", args.obs_dim),
+                        ("--n-actions", args.n_actions), ("--episodes", args.episodes),
+                        ("--episode-range", args.episode_range), ("--window", args.window)):
         if value is not None:
             common += [flag, str(value)]
     bar = Progress(f"sweep of {len(members)} runs, {args.jobs} at a time", len(members), not args.quiet)
@@ -493,9 +544,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         checkpoint = Checkpoint.load(args.checkpoint)
     except CheckpointError as err:
         raise CliError(str(err)) from None
-    env_id = args.env or checkpoint.metadata.get("env_id")
+    task = checkpoint.task
+    env_id = args.env or (task.gym_env_id if task is not None else None) or checkpoint.metadata.get("env_id")
     if env_id not in ENVS:
-        raise CliError(f"{args.checkpoint}: no known environment in the metadata; pass --env")
+        name = task.name if task is not None else env_id
+        raise CliError(f"{args.checkpoint}: the task {name!r} has no gym environment; cq2l evaluate plays gym tasks "
+                       f"only ({', '.join(ENVS)}: pass --env for one that fits the model)")
     policy = GreedyPolicy(checkpoint)
     if policy.obs_dim != ENVS[env_id].obs_dim or policy.n_actions != ENVS[env_id].n_actions:
         raise CliError(f"{args.checkpoint}: model ({policy.obs_dim} inputs, {policy.n_actions} actions) does not fit {env_id}")
@@ -553,6 +607,7 @@ def cmd_import_minari(args: argparse.Namespace) -> int:
     try:
         contents = read_minari(args.dataset)
         meta = dict(contents.metadata)
+        meta["task"] = _data_task(meta.get("env_id"), contents.transitions.obs_dim, meta.get("n_actions")).to_dict()
         write_bag(args.bag, contents.transitions, args.storage, meta, args.rows_per_message)
     except BagError as err:  # includes MinariError
         raise CliError(str(err)) from None
@@ -560,6 +615,17 @@ def cmd_import_minari(args: argparse.Namespace) -> int:
     _emit(args, data, f"wrote {args.bag}: {len(contents.transitions)} transitions, {meta['episodes']} episodes "
           f"from {args.dataset}")
     return 0
+
+
+def _data_task(env_id: Any, obs_dim: int, n_actions: Any):
+    """The task of imported data: the preset of a gym ``env_id`` that fits, else the derived one."""
+    from cq2l_ros.task import task_for
+
+    if isinstance(env_id, str) and env_id in ENVS and ENVS[env_id].obs_dim == obs_dim:
+        return preset(env_id)
+    if type(n_actions) is not int:
+        raise CliError("the dataset does not say how many actions it has")
+    return task_for(obs_dim, n_actions, name=env_id if isinstance(env_id, str) and env_id else "task")
 
 
 def cmd_export_minari(args: argparse.Namespace) -> int:
@@ -571,7 +637,9 @@ def cmd_export_minari(args: argparse.Namespace) -> int:
     try:
         contents = read_bag(args.bag, ENVS[env_id].obs_dim if env_id else None)
         env_id = env_id or contents.metadata.get("env_id")
-        n_actions = args.actions or contents.metadata.get("n_actions") or (ENVS[env_id].n_actions if env_id in ENVS else None)
+        bag_task = contents.metadata.get("task") if isinstance(contents.metadata.get("task"), dict) else {}
+        n_actions = (args.actions or contents.metadata.get("n_actions") or bag_task.get("n_actions")
+                     or (ENVS[env_id].n_actions if env_id in ENVS else None))
         if n_actions is None:
             raise CliError(f"{args.bag}: the bag names no known environment; pass --env or --actions")
         dataset = write_minari(contents.transitions, args.dataset, n_actions, env_id)

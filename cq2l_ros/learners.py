@@ -186,6 +186,14 @@ def make_config(learner: str = "cq2l", **overrides: Any) -> LearnerConfig:
     return replace(LearnerConfig(), **chosen)
 
 
+def task_settings(task: TaskSpec, encoding: str | None = None) -> dict[str, Any]:
+    """The ``LearnerConfig`` fields of ``task``: ``env_id`` (its name), ``task`` (``None`` for an
+    unchanged gym preset, so its config reads as before) and ``encoding`` (the task's unless one is asked).
+    """
+    return {"env_id": task.name, "task": None if task.is_preset else task.to_dict(),
+            "encoding": encoding or task.encoding}
+
+
 def resume_config(saved: LearnerConfig, overrides: dict[str, Any]) -> tuple[LearnerConfig, list[str]]:
     """The config of a resumed run: ``saved`` with ``overrides`` applied (``None`` = keep), and
     one line per setting that changed. ``ValueError`` for a change of a ``FIXED_AT_START``

@@ -343,8 +343,8 @@ def resolve_task(task: TaskSpec | dict | str | None = None, env_id: str | None =
                  n_actions: int | None = None, metadata: dict[str, Any] | None = None,
                  source: str = "task") -> TaskSpec:
     """The task from the first of: ``task`` (a spec, a mapping, or a task file path), ``env_id``
-    (a preset), ``obs_dim`` and ``n_actions`` (derived), the bag ``metadata`` ("task", or a preset
-    env_id); ``TaskError`` saying what to pass when none applies.
+    (a preset), ``obs_dim`` and ``n_actions`` (derived), the bag ``metadata`` ("task", a preset
+    env_id, or obs_dim and n_actions); ``TaskError`` saying what to pass when none applies.
     """
     if isinstance(task, TaskSpec):
         return task
@@ -363,4 +363,6 @@ def resolve_task(task: TaskSpec | dict | str | None = None, env_id: str | None =
         return TaskSpec.from_dict(metadata["task"], f"{source} metadata task")
     if isinstance(metadata.get("env_id"), str) and metadata["env_id"] in ENVS:
         return preset(metadata["env_id"])
+    if type(metadata.get("obs_dim")) is int and type(metadata.get("n_actions")) is int:  # e.g. a Minari dataset's
+        return task_for(metadata["obs_dim"], metadata["n_actions"])
     raise TaskError(f"{source}: the data names no task; give a task file, or obs_dim and n_actions")

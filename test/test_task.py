@@ -144,3 +144,178 @@ def test_version_2_task_must_agree_with_the_architecture():
     del obj["task"]
     with pytest.raises(CheckpointError, match="missing 'task'"):
         Checkpoint.from_json(json.dumps(obj))
+
+
+# ---- a robot's task: 7 inputs in raw units, 5 actions -----------------------------------------
+
+TASK_FILE = "name: arm7\nobs_dim: 7\nn_actions: 5\nn_layers: 2\n"
+#: Inputs in very different units (millimetres, radians, ...): the task's scale must take care of them.
+UNITS = np.array([1000.0, 0.01, 3.0, 50.0, 1.0, 0.2, 7.0])
+
+
+def robot_bag(path: Path, metadata: dict | None = None, episodes: int = 4, steps: int = 25) -> Path:
+    """A synthetic bag of a 7-input, 5-action robot, written by the package's BagWriter."""
+    from cq2l_ros.data.bags import BagWriter
+    from cq2l_ros.data.dataset import Transitions
+
+    rng = np.random.default_rng(0)
+    n = episodes * steps
+    obs = rng.normal(size=(n, 7)) * UNITS + 100.0
+    actions = rng.integers(0, 5, n)
+    terminated = np.zeros(n)
+    terminated[steps - 1::steps] = 1.0
+    data = Transitions(obs, actions, (actions == 2).astype(float), obs + rng.normal(size=(n, 7)) * UNITS, terminated,
+                       np.zeros(n))
+    with BagWriter(path, metadata=metadata or {"recorded_by": "a robot"}) as writer:
+        writer.write(data, rows_per_message=5)
+    return path
+
+
+@pytest.fixture
+def task_file(tmp_path) -> Path:
+    path = tmp_path / "arm7.yaml"
+    path.write_text(TASK_FILE)
+    return path
+
+
+def test_cq2l_train_with_a_task_file(tmp_path, task_file, capsys):
+    from cq2l_ros.cli import main
+
+    bag = robot_bag(tmp_path / "bag")
+    out = tmp_path / "run"
+    assert main(["train", str(bag), "--task", str(task_file), "--steps", "20", "--eval-every", "10",
+                 "--checkpoint-every", "10", "--out", str(out), "--quiet", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["env_id"] == "arm7" and summary["final_mean_return"] is None and summary["updates"] == 20
+    checkpoint = Checkpoint.load(out / "checkpoint.json")
+    task = checkpoint.task
+    assert (task.name, task.obs_dim, task.n_actions, task.n_layers) == ("arm7", 7, 5, 2)
+    # the input scale came from the training data (1/std per input), so raw units give O(1) angles
+    assert task.input_scale is not None and 1e-4 < task.input_scale[0] < 1e-2 and task.input_scale[1] > 10
+    assert Checkpoint.load(out / "selected.json").task == task
+    # without a task flag a foreign bag is refused with one line naming the way out
+    assert main(["train", str(bag), "--steps", "2", "--out", str(tmp_path / "r2"), "--quiet"]) == 2
+    assert "pass --task FILE, or --obs-dim and --n-actions" in capsys.readouterr().err
+    # the two numbers alone: derived task (7 qubits, Z0..Z4)
+    assert main(["train", str(bag), "--obs-dim", "7", "--n-actions", "5", "--steps", "2", "--select", "none",
+                 "--out", str(tmp_path / "r3"), "--quiet"]) == 0
+    assert Checkpoint.load(tmp_path / "r3" / "checkpoint.json").task.observables == ((0,), (1,), (2,), (3,), (4,))
+    # evaluate plays gym tasks only: one line for a robot task
+    assert main(["evaluate", str(out / "checkpoint.json")]) == 2
+    err = capsys.readouterr().err
+    assert "has no gym environment" in err and err.count("\n") == 1
+
+
+def test_a_bag_carrying_its_task_needs_no_flags(tmp_path, capsys):
+    from cq2l_ros.cli import main
+
+    task = TaskSpec.from_dict({"name": "arm7", "obs_dim": 7, "n_actions": 5, "n_layers": 2})
+    bag = robot_bag(tmp_path / "bag", {"task": task.to_dict()})
+    assert main(["info", str(bag), "--json"]) == 0
+    assert TaskSpec.from_dict(json.loads(capsys.readouterr().out)["task"]) == task
+    assert main(["train", str(bag), "--steps", "4", "--select", "none", "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    assert Checkpoint.load(tmp_path / "run" / "checkpoint.json").task.name == "arm7"
+    assert main(["train", str(bag), "--env", "CartPole-v0", "--steps", "4", "--out", str(tmp_path / "r2"),
+                 "--quiet"]) == 2
+    assert "obs_dim" in capsys.readouterr().err  # 7 inputs are not CartPole's 4
+
+
+def test_bad_task_file_is_a_one_line_cli_error(tmp_path, capsys):
+    from cq2l_ros.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("obs_dim: 7\nn_actions: 0\n")
+    bag = robot_bag(tmp_path / "bag")
+    assert main(["train", str(bag), "--task", str(bad), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "n_actions must be an integer in 1..256" in err and str(bad) in err
+
+
+def test_collected_bags_carry_their_task(tmp_path):
+    from cq2l_ros.cli import main
+    from cq2l_ros.data.bags import read_bag
+
+    bag = tmp_path / "bag"
+    assert main(["collect", "--env", "MountainCar-v0", "--policy", "random", "--steps", "30", "--seed", "0",
+                 "--out", str(bag), "--quiet"]) == 0
+    assert TaskSpec.from_dict(read_bag(bag).metadata["task"]) == preset("MountainCar-v0")
+
+
+def test_trainer_node_trains_a_task_file_and_policy_node_serves_it(tmp_path, task_file):
+    from rclpy.parameter import Parameter
+    from rosutil import Graph
+    from std_msgs.msg import Float32MultiArray, Int32, String
+
+    from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, float_array_msg
+    from cq2l_ros.nodes.policy_node import PolicyNode
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    def params(**values):
+        return [Parameter(k, value=v) for k, v in values.items()]
+
+    bag = robot_bag(tmp_path / "bag")
+    graph = Graph()
+    try:
+        models: list[str] = []
+        listener = graph.node("listener")
+        listener.create_subscription(String, "cq2l/policy_model", lambda m: models.append(m.data), MODEL_QOS)
+        trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+            bags=[str(bag)], task_file=str(task_file), min_transitions=1, subscribe=False, max_updates=20,
+            publish_every=10, checkpoint_dir=str(tmp_path / "ckpt"))))
+        assert trainer.task.name == "arm7" and trainer.get_parameter("env_id").value == "CartPole-v0"
+        assert graph.spin_until(lambda: trainer.finished and len(models) >= 2, 60)
+        served = Checkpoint.from_json(models[-1])
+        assert served.task.name == "arm7" and served.task.input_scale[1] > 10  # scale from the bag's data
+        assert Checkpoint.load(tmp_path / "ckpt" / "checkpoint.json").task == served.task
+
+        policy = graph.add(PolicyNode(context=graph.context, parameter_overrides=params(
+            checkpoint=str(tmp_path / "ckpt" / "checkpoint.json"))))
+        client = graph.node("client")
+        obs_pub = client.create_publisher(Float32MultiArray, "observation", IO_QOS)
+        actions, q_values = [], []
+        client.create_subscription(Int32, "action", lambda m: actions.append(m.data), IO_QOS)
+        client.create_subscription(Float32MultiArray, "q_values", lambda m: q_values.append(list(m.data)), IO_QOS)
+        assert graph.spin_until(lambda: obs_pub.get_subscription_count() > 0 and policy.count_subscribers("action") > 0)
+        rng = np.random.default_rng(1)
+        observations = [(rng.normal(size=7) * UNITS + 100.0).astype(np.float32) for _ in range(3)]
+        for obs in observations:
+            obs_pub.publish(float_array_msg(obs.tolist(), "observation"))
+        assert graph.spin_until(lambda: len(q_values) == 3)
+        reference = GreedyPolicy(Checkpoint.load(tmp_path / "ckpt" / "checkpoint.json"))
+        expected = [reference.q_values(o.astype(float)) for o in observations]
+        np.testing.assert_allclose(q_values, expected, rtol=1e-5, atol=1e-6)
+        assert actions == [int(np.argmax(q)) for q in expected]
+    finally:
+        graph.close()
+
+
+def test_trainer_node_task_parameters(tmp_path, task_file):
+    from rclpy.parameter import Parameter
+    from rosutil import Graph
+
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    def trainer(graph, **values):
+        return graph.add(TrainerNode(context=graph.context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in values.items()]))
+
+    task = TaskSpec.from_dict({"name": "arm7", "obs_dim": 7, "n_actions": 5, "n_layers": 2})
+    carrying = robot_bag(tmp_path / "carrying", {"task": task.to_dict()})
+    foreign = robot_bag(tmp_path / "foreign")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("obs_dim: 7\nn_actions: 5\nencoding: cos\n")
+    graph = Graph()
+    try:
+        assert trainer(graph, bags=[str(carrying)], subscribe=False).task == task  # from the bag's metadata
+        node = trainer(graph, obs_dim=7, n_actions=5, bags=[str(foreign)], subscribe=False)
+        assert node.task.n_qubits == 7 and len(node.dataset) == 100
+        with pytest.raises(ValueError, match="parameter task_file: .*bad.yaml: encoding must be one of"):
+            trainer(graph, task_file=str(bad))
+        with pytest.raises(ValueError, match="obs_dim and n_actions: give both"):
+            trainer(graph, obs_dim=7)
+        with pytest.raises(ValueError, match="parameter bags: .*width|parameter bags: .*obs_dim"):
+            trainer(graph, bags=[str(foreign)])  # a foreign bag with the CartPole preset: rows do not fit
+        with pytest.raises(ValueError, match="disagrees with the bags' task 'arm7'"):
+            trainer(graph, bags=[str(carrying)], env_id="Acrobot-v1")
+    finally:
+        graph.close()

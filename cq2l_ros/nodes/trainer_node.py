@@ -33,11 +33,11 @@ from std_msgs.msg import Float32MultiArray, String
 from cq2l_ros import protocol
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError
 from cq2l_ros.data.bags import BagError, read_bags
-from cq2l_ros.data.codec import CodecError, LayoutError, decode_message
+from cq2l_ros.data.codec import CodecError, LayoutError, check_rows, decode_message
 from cq2l_ros.data.dataset import ReplayBuffer
-from cq2l_ros.envs import ENVS, env_spec
+from cq2l_ros.envs import ENVS
 from cq2l_ros.fileio import remove_stale_temporaries
-from cq2l_ros.learners import PRESETS, Learner, LearnerConfig, make_config, settings
+from cq2l_ros.learners import PRESETS, Learner, LearnerConfig, make_config, settings, task_settings
 from cq2l_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
@@ -51,6 +51,7 @@ from cq2l_ros.nodes.common import (
     run,
 )
 from cq2l_ros.selection import CRITERIA, DeploymentGate
+from cq2l_ros.task import TaskError, TaskSpec, resolve_task
 
 CHECKPOINT_NAME = "checkpoint.json"
 #: Held-out transitions kept for the deployment gate (the newest; bounds the cost of a score).
@@ -90,7 +91,13 @@ def _gate_changed(node: TrainerNode, _value: object) -> None:
 
 #: The trainer's own parameters (the learner's follow: ``learner_setting_params``).
 TRAINER_PARAMETERS = (
-    Param("env_id", LearnerConfig.env_id, f"environment: one of {', '.join(ENVS)}"),
+    Param("env_id", LearnerConfig.env_id, f"gym task (preset): one of {', '.join(ENVS)}; used when task_file, "
+          "obs_dim/n_actions and the bags' metadata name no task"),
+    Param("task_file", "", "task file (YAML, see cq2l_ros/task.py) of a task of your own ('' = none)"),
+    Param("obs_dim", UNSET_INT, f"observation length of a task without a task file, with n_actions ({UNSET_INT}: unset)",
+          minimum=0),
+    Param("n_actions", UNSET_INT, f"number of actions of a task without a task file, with obs_dim ({UNSET_INT}: unset)",
+          minimum=0),
     Param("bags", [], "rosbag2 bags (folders or .mcap/.db3 files) loaded at start"),
     Param("subscribe", True, "also take transitions from cq2l/transitions", attribute="subscribe"),
     Param("capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1),
@@ -140,9 +147,15 @@ class TrainerNode(Node):
         env_id, bags, capacity, ckpt_dir = values["env_id"], values["bags"], values["capacity"], values["checkpoint_dir"]
         resume, period, holdout_fraction = values["resume"], values["diagnostics_period"], values["holdout_fraction"]
 
-        if env_id not in ENVS:
-            raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)}")
-        self.spec = env_spec(env_id)
+        given = self._given_task(values)
+        bag_contents = None
+        if bags:  # read before the task is settled: their metadata may name it
+            try:
+                bag_contents = read_bags(bags, given.obs_dim if given else None, given.n_actions if given else None)
+            except BagError as err:
+                raise ValueError(f"parameter bags: {err}") from None
+        self.task = given or self._data_task(values, bag_contents.metadata if bag_contents is not None else None)
+        env_id = self.task.name
         self.checkpoint_path = Path(ckpt_dir) / CHECKPOINT_NAME if ckpt_dir else None
         self.checkpoint_write_failures = 0
         self.checkpoint_error = ""  # why the last checkpoint write failed ("" if it did not)
@@ -164,7 +177,7 @@ class TrainerNode(Node):
         if saved_learner and self.learner_name != saved_learner:
             raise ValueError(f"cannot resume: {self.checkpoint_path} was trained as {saved_learner}, not {self.learner_name}")
         if saved is None:
-            base = make_config(self.learner_name, env_id=env_id)
+            base = make_config(self.learner_name, **task_settings(self.task))
         else:
             state = saved.training_state or {}
             try:
@@ -180,16 +193,18 @@ class TrainerNode(Node):
             self.get_logger().info("lr_schedule linear needs max_updates > 0 to end; learning rates stay constant")
         self.gate: DeploymentGate | None = None
         self.configure_gate()
-        self.held_out = ReplayBuffer(self.spec.obs_dim, HELD_OUT_CAPACITY)
+        self.held_out = ReplayBuffer(self.task.obs_dim, HELD_OUT_CAPACITY)
         self.held_out_every = max(2, round(1.0 / holdout_fraction))  # live messages: one in this many held out
         self.holdout_fraction = holdout_fraction
-        self.dataset = ReplayBuffer(self.spec.obs_dim, capacity)
+        self.dataset = ReplayBuffer(self.task.obs_dim, capacity)
         self.bag_rows = 0
-        if bags:
+        if bag_contents is not None:
+            contents = bag_contents
             try:
-                contents = read_bags(bags, self.spec.obs_dim, self.spec.n_actions)
-            except BagError as err:
-                raise ValueError(f"parameter bags: {err}") from None
+                check_rows(contents.transitions.to_rows(float), self.task.obs_dim, self.task.n_actions)
+            except CodecError as err:
+                raise ValueError(f"parameter bags: {bags[0]}: the data does not fit the task {self.task.name}: "
+                                 f"{err}") from None
             self._add_bag_data(contents.transitions)
             self.bag_rows = len(contents.transitions)
             self.get_logger().info(f"loaded {self.bag_rows} transitions from {len(bags)} bag(s)")
@@ -217,6 +232,41 @@ class TrainerNode(Node):
             f"{self.learner.updates} updates so far, max_updates={self.max_updates or 'none'}"
         )
 
+    @staticmethod
+    def _given_task(values: dict) -> TaskSpec | None:
+        """The task of ``task_file`` or ``obs_dim``/``n_actions`` (``None`` if neither is given)."""
+        obs_dim, n_actions = values["obs_dim"] or None, values["n_actions"] or None
+        if (obs_dim is None) != (n_actions is None):
+            raise ValueError("parameters obs_dim and n_actions: give both (or a task_file)")
+        if values["task_file"] and obs_dim is not None:
+            raise ValueError("parameters task_file and obs_dim/n_actions: give one of them")
+        try:
+            if values["task_file"]:
+                return TaskSpec.from_yaml(values["task_file"])
+            return resolve_task(obs_dim=obs_dim, n_actions=n_actions) if obs_dim is not None else None
+        except TaskError as err:
+            raise ValueError(f"parameter {'task_file' if values['task_file'] else 'obs_dim'}: {err}") from None
+
+    @staticmethod
+    def _data_task(values: dict, metadata: dict | None) -> TaskSpec:
+        """The task the bags' ``metadata`` names, else the preset ``env_id``; an ``env_id`` other
+        than the default that disagrees with the bags is a ``ValueError``.
+        """
+        env_id = values["env_id"]
+        try:
+            task = resolve_task(metadata=metadata, source="bags") if metadata else None
+        except TaskError:
+            task = None  # a foreign bag: the preset env_id, if its rows fit
+        if task is not None:
+            if env_id not in (LearnerConfig.env_id, task.name):
+                raise ValueError(f"parameter env_id {env_id!r} disagrees with the bags' task {task.name!r}; "
+                                 "leave env_id unset or give a task_file")
+            return task
+        if env_id not in ENVS:
+            raise ValueError(f"parameter env_id: unknown environment {env_id!r}; known: {', '.join(ENVS)} "
+                             "(or give task_file, or obs_dim and n_actions)")
+        return resolve_task(env_id=env_id)
+
     def configure_gate(self) -> None:
         """The deployment gate as ``deploy_gate``, ``gate_criterion`` and ``gate_tolerance`` say
         (at start and on a live change); a gate kept on keeps its served model and refusals.
@@ -230,15 +280,17 @@ class TrainerNode(Node):
     def _make_learner(self, env_id: str, saved: Checkpoint | None, overrides: dict) -> Learner:
         if saved is None:
             try:
-                return Learner(make_config(self.learner_name, env_id=env_id, **overrides))
+                return Learner(make_config(self.learner_name, **{**overrides, **task_settings(self.task,
+                                                                                             overrides.get("encoding"))}))
             except ValueError as err:
                 raise ValueError(f"learner parameters: {err}") from None
         try:
             learner, changes = Learner.resume(saved, overrides)
         except (CheckpointError, ValueError, KeyError) as err:
             raise ValueError(f"cannot resume from {self.checkpoint_path}: {err}") from None
-        if learner.config.env_id != env_id:
-            raise ValueError(f"cannot resume: {self.checkpoint_path} is for {learner.config.env_id}, not {env_id}")
+        trained = learner.config.task_spec()
+        if (trained.name, trained.obs_dim, trained.n_actions) != (env_id, self.task.obs_dim, self.task.n_actions):
+            raise ValueError(f"cannot resume: {self.checkpoint_path} is for {trained.name}, not {env_id}")
         self.get_logger().info(f"resumed from {self.checkpoint_path} at {learner.updates} updates")
         for change in changes:
             self.get_logger().info(f"resume: {change}")
@@ -264,7 +316,7 @@ class TrainerNode(Node):
         """Validate one message (N >= 1 rows) and add it to the dataset."""
         self.messages_received += 1
         try:
-            rows = decode_message(raw, self.spec.obs_dim, self.spec.n_actions)
+            rows = decode_message(raw, self.task.obs_dim, self.task.n_actions)
         except CodecError as err:
             self._reject("layout" if isinstance(err, LayoutError) else "values", str(err))
             return
@@ -280,7 +332,7 @@ class TrainerNode(Node):
         """Updates for up to ``update_slice`` seconds, then back to the executor."""
         if self.finished or len(self.dataset) < self.min_transitions:
             return
-        if self.learner.updates == 0 and self.learner.config.lambda_init == "data":
+        if self.learner.updates == 0:  # the task's input scale from the data, lambda_init "data"
             self.learner.init_from_data(self.dataset.transitions().obs)
         start = time.perf_counter()
         learner, batch_size, w = self.learner, self.learner.config.batch_size, self._window
