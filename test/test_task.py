@@ -319,3 +319,33 @@ def test_trainer_node_task_parameters(tmp_path, task_file):
             trainer(graph, bags=[str(carrying)], env_id="Acrobot-v1")
     finally:
         graph.close()
+
+
+@pytest.mark.parametrize(("obs_dim", "encoding"), [(7, "linear"), (7, "arctan"), (11, "linear")])
+def test_exported_programs_apply_the_input_scale(tmp_path, obs_dim, encoding):
+    qasm3 = pytest.importorskip("qiskit.qasm3")
+    pytest.importorskip("qiskit_qasm3_import")
+    from qiskit.quantum_info import SparsePauliOp, Statevector
+
+    from cq2l_ros.export.qasm import export_qasm
+    from cq2l_ros.learners import Learner, make_config
+
+    task = task_for(obs_dim, 3, n_layers=3, encoding=encoding)
+    learner = Learner(make_config("cq2l", env_id=task.name, task=task.to_dict(), encoding=encoding))
+    rng = np.random.default_rng(2)
+    learner.init_from_data(rng.normal(size=(50, obs_dim)) * 40.0)
+    checkpoint = learner.checkpoint()
+    obs = rng.normal(size=obs_dim) * 40.0
+    unbound = encoding == "linear"  # s_<d> inputs; arctan programs take angles: bind the observation
+    export_qasm(checkpoint, tmp_path / "p.qasm", None if unbound else obs)
+    side = json.loads((tmp_path / "p.json").read_text())
+    q = 0.0
+    for entry in side["networks"].values():
+        circuit = qasm3.loads((tmp_path / entry["program"]).read_text())
+        if unbound:
+            circuit = circuit.assign_parameters({p: obs[int(p.name[2:])] for p in circuit.parameters})
+        state = Statevector(circuit.remove_final_measurements(inplace=False))
+        n = side["n_qubits"]
+        q = q + np.array(entry["nu"]) * np.array([state.expectation_value(SparsePauliOp.from_sparse_list(
+            [("Z" * len(o), o, 1.0)], num_qubits=n)).real for o in side["observables"]])
+    np.testing.assert_allclose(q / len(side["networks"]), GreedyPolicy(checkpoint).q_values(obs), atol=1e-9)

@@ -52,7 +52,7 @@ def input_names(qfunction: QuantumQ) -> list[str]:
     circuit = qfunction.circuit
     if qfunction.encoding == "arctan":
         return [f"theta_{layer}_{q}" for layer in range(circuit.n_layers) for q in range(circuit.n_qubits)]
-    return [f"s_{q}" for q in range(circuit.n_qubits)]
+    return [f"s_{d}" for d in range(qfunction.obs_dim)]
 
 
 def circuit_qasm(qfunction: QuantumQ, title: str, obs: np.ndarray | None = None) -> str:
@@ -80,8 +80,12 @@ def circuit_qasm(qfunction: QuantumQ, title: str, obs: np.ndarray | None = None)
                 angle = _number(bound[layer, q])
             elif qfunction.encoding == "arctan":
                 angle = f"theta_{layer}_{q}"
-            else:
-                angle = f"{_number(lam[layer, q])} * s_{q}"
+            elif qfunction.uploads[layer, q] < 0:  # a padded slot of the last input group: no input
+                angle = "0.0"
+            else:  # the task's fixed input scale folded into the coefficient
+                d = int(qfunction.uploads[layer, q])
+                scale = 1.0 if qfunction.input_scale is None else qfunction.input_scale[d]
+                angle = f"{_number(lam[layer, q] if scale == 1.0 else lam[layer, q] * scale)} * s_{d}"
             lines.append(f"rx({angle}) q[{q}];")
     lines.append("// final variational layer")
     variational(n_layers)
@@ -141,10 +145,14 @@ def sidecar(checkpoint: Checkpoint, members: dict[str, Any], programs: dict[str,
         inputs: dict[str, Any] = {"names": [], "bound_observation": obs.tolist()}
     elif encoding == "arctan":
         inputs = {"names": input_names(first),
-                  "how": "theta_<l>_<q> = arctan(lam[l][q] * s[q]) with the network's lam (below) and the "
-                         "observation s; radians"}
+                  "how": "theta_<l>_<q> = arctan(lam[l][q] * input_scale[d] * s[d]), d = uploads[l][q] (0 where d "
+                         "is -1), with the network's lam (below) and the observation s; radians"}
+        inputs["input_scale"] = (first.input_scale.tolist() if first.input_scale is not None
+                                 else [1.0] * first.obs_dim)
+        inputs["uploads"] = first.uploads.tolist()
     else:
-        inputs = {"names": input_names(first), "how": "s_<q> = observation feature q (the program scales it by lam)"}
+        inputs = {"names": input_names(first), "how": "s_<d> = observation feature d (the program scales it by lam "
+                  "and the task's input scale)"}
     observables = [list(o) for o in first.circuit.observables]
     networks = {}
     for name, qf in members.items():
