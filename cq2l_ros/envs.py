@@ -1,4 +1,9 @@
-"""The per-environment table: one place for everything that differs between tasks."""
+"""The gym tasks' table: what differs between the three gymnasium tasks the package evaluates in.
+
+It is the data of the task presets (``task.preset(env_id)`` builds the ``TaskSpec`` of a row);
+any other task, a robot's, is a ``task.TaskSpec`` of its own. The gym code paths (evaluation,
+the bridge, the behaviour agent, benchmarks) use ``env_spec``.
+"""
 
 from __future__ import annotations
 

@@ -349,3 +349,8 @@ def test_exported_programs_apply_the_input_scale(tmp_path, obs_dim, encoding):
         q = q + np.array(entry["nu"]) * np.array([state.expectation_value(SparsePauliOp.from_sparse_list(
             [("Z" * len(o), o, 1.0)], num_qubits=n)).real for o in side["observables"]])
     np.testing.assert_allclose(q / len(side["networks"]), GreedyPolicy(checkpoint).q_values(obs), atol=1e-9)
+
+
+def test_the_example_task_file_is_the_derived_task():
+    example = TaskSpec.from_yaml(Path(__file__).resolve().parents[1] / "config" / "task_example.yaml")
+    assert example == TaskSpec.from_dict({"name": "my_robot", "obs_dim": 7, "n_actions": 5})

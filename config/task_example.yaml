@@ -1,0 +1,12 @@
+# A task of your own robot: cq2l train BAG --task config/task_example.yaml, or trainer_node
+# --ros-args -p task_file:=config/task_example.yaml. Only obs_dim and n_actions are required;
+# every other key below shows its derived default (the rules: cq2l_ros/task.py).
+name: my_robot
+obs_dim: 7                 # observation length: the rows of the bag
+n_actions: 5               # discrete actions 0..4
+n_qubits: 7                # one per input, at most 8; more inputs than qubits are re-uploaded in groups
+n_layers: 5
+observables: [[0], [1], [2], [3], [4]]   # action a reads Z on qubit a (then pairs, triples, ...)
+encoding: linear           # RX(lam * s); arctan: RX(arctan(lam * s))
+input_scale: data          # 1/std of each input over the training data, kept in the checkpoint;
+                           # none, or one positive number per input
