@@ -18,7 +18,7 @@ from cq2l_ros.nodes.common import RCLPY_PARAMETERS
 
 #: module -> node class
 NODES = {"bag_recorder_node": "BagRecorderNode", "bag_player_node": "BagPlayerNode", "trainer_node": "TrainerNode",
-         "gym_bridge_node": "GymBridgeNode"}
+         "gym_bridge_node": "GymBridgeNode", "policy_node": "PolicyNode"}
 
 
 def run_main(module: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:

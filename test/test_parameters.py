@@ -206,3 +206,50 @@ def test_bridge_epsilon_is_live_and_its_pairing_bounds_are_read_only(graph):
     start = len(actions)
     assert graph.spin_until(lambda: len(actions) >= start + 40)
     assert 1 in actions[start + 20:]  # random now: all 20 zero has probability 2**-20
+
+
+# ---- policy_node ---------------------------------------------------------------------------------
+
+
+def test_policy_shots_and_noise_are_live_and_bad_values_change_nothing(graph, tmp_path):
+    from cq2l_ros.learners import Learner, make_config
+    from cq2l_ros.nodes.common import IO_QOS
+    from cq2l_ros.nodes.common import float_array_msg as obs_msg
+    from cq2l_ros.nodes.policy_node import PolicyNode
+
+    ckpt = Learner(make_config("cq2l", seed=4)).checkpoint().save(tmp_path / "m.json")
+    node = graph.add(PolicyNode(context=graph.context, parameter_overrides=params(checkpoint=str(ckpt))))
+    user = graph.node("user")
+    obs_pub = user.create_publisher(Float32MultiArray, "observation", IO_QOS)
+    q_values = []
+    user.create_subscription(Float32MultiArray, "q_values", lambda m: q_values.append(list(m.data)), IO_QOS)
+    client = ParamClient(graph, "policy_node")
+    assert graph.spin_until(lambda: obs_pub.get_subscription_count() > 0 and node.count_subscribers("q_values") > 0)
+
+    def answers(n: int) -> list[list[float]]:
+        start = len(q_values)
+        for _ in range(n):
+            obs_pub.publish(obs_msg([0.3, -0.1, 0.2, 0.5], "observation"))
+        assert graph.spin_until(lambda: len(q_values) == start + n)
+        return q_values[start:]
+
+    exact = answers(3)
+    assert exact[0] == exact[1] == exact[2]  # shots = 0: the exact readout
+    refused = client.set(shots=-5)
+    assert not refused.successful and node.shots == 0
+    refused = client.set(noise="depol1=banana")
+    assert not refused.successful and refused.reason.startswith("parameter noise:") and node.noise is None
+    assert client.get("noise") == ""
+    for name, value in (("checkpoint", ""), ("seed", 9), ("queue_depth", 3), ("mapping_file", "x.yaml")):
+        refused = client.set(**{name: value})
+        assert not refused.successful and "read-only" in refused.reason, name
+    assert answers(2) == exact[:2]  # nothing changed
+
+    assert client.set(shots=200).successful and node.shots == 200
+    sampled = answers(3)
+    assert len({tuple(q) for q in sampled}) > 1  # each readout sampled now
+    assert client.set(shots=0).successful
+    assert client.set(noise="depol1=0.05,readout=0.05").successful and node.noise is not None
+    noisy = answers(1)[0]
+    assert noisy != exact[0]
+    assert client.set(noise="").successful and node.noise is None and answers(1)[0] == exact[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import textwrap
 import traceback
@@ -65,6 +66,12 @@ ANSWER_QOS = QoSProfile(depth=ANSWER_DEPTH, reliability=ReliabilityPolicy.RELIAB
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def bounds_text(low: float | None, high: float | None) -> str:
+    """A range in words: '>= low and <= high' (an unbounded side left out)."""
+    return " and ".join(b for b in (f">= {low}" if low is not None else "",
+                                    f"<= {high}" if high not in (None, math.inf) else "") if b)
+
+
 @dataclass(frozen=True)
 class Param:
     """One node parameter: the single source of its declaration, its validation and its ``--help`` line.
@@ -114,8 +121,7 @@ class Param:
         """The allowed values in words ('' if any value of the type is)."""
         if self.choices:
             return "one of: " + ", ".join(self.choices)
-        return " and ".join(b for b in (f">= {self.minimum}" if self.minimum is not None else "",
-                                        f"<= {self.maximum}" if self.maximum is not None else "") if b)
+        return bounds_text(self.minimum, self.maximum)
 
     def descriptor(self) -> ParameterDescriptor:
         """The ``ParameterDescriptor``: description, range, read-only unless live."""
@@ -240,9 +246,7 @@ def _declare(node: Node, name: str, default: Any, descriptor: ParameterDescripto
         raise ValueError(f"parameter {name}: must be {_TYPE_NAMES.get(expected, expected.name)}{got}") from err
     except InvalidParameterValueException as err:
         given = getattr(node, "_parameter_overrides", {}).get(name)
-        low, high = limits
-        bounds = " and ".join(b for b in (f">= {low}" if low is not None else "", f"<= {high}" if high is not None else "")
-                              if b)
+        bounds = bounds_text(*limits)
         got = f", got {given.value!r}" if given is not None else ""
         raise ValueError(f"parameter {name}: must be {bounds or 'valid'}{got}") from err
 

@@ -50,13 +50,14 @@ from cq2l_ros.nodes.common import (
     OBSERVATION_QOS,
     OBSERVATION_TOPIC,
     Q_VALUES_TOPIC,
+    Param,
     RCLError,
-    declare,
+    declare_parameters,
     diagnostic_array,
     run,
 )
 from cq2l_ros.nodes.robot_io import MappedCommand, MappedInputs, MemberValues, disagreement, mapping_path, now_ns
-from cq2l_ros.quantum.density import NoiseError, parse_noise
+from cq2l_ros.quantum.density import parse_noise
 
 REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
 #: Why a mapped observation got the safe command (see the module docstring).
@@ -65,36 +66,49 @@ SAFE_REASONS = ("stale", "no_model", "disagreement", "non_finite")
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
+def _noise_model(text: str):
+    """The noise model a ``noise`` parameter names (None for '')."""
+    return parse_noise(text) if text else None
+
+
+def _warn_period_changed(node: PolicyNode, period: float) -> None:
+    if node.mapping is not None:
+        node.inputs.warn_period = period
+
+
 class PolicyNode(Node):
     """Serves a ``GreedyPolicy`` over DDS; models swap atomically between two observations."""
 
+    #: Live: the readout (shots, noise), q_values on or off, the safety threshold, warnings.
+    PARAMETERS = (
+        Param("checkpoint", "", "checkpoint JSON to load at start ('' = none)", attribute="checkpoint_path"),
+        Param("subscribe_model", True, "take new models from cq2l/policy_model", attribute="subscribe_model"),
+        Param("shots", 0, "measurements per observable for the readout (0 = exact)", minimum=0, live=True,
+              attribute="shots"),
+        Param("noise", "", "noise model of the circuits, as `cq2l evaluate --noise` (e.g. depol1=0.001,"
+              "depol2=0.01,damping=0.001,readout=0.02, or a JSON/YAML file; '' = none)", live=True,
+              attribute="noise", convert=_noise_model),
+        Param("publish_q_values", True, "also publish q_values for each answer", live=True,
+              attribute="publish_q_values"),
+        Param("seed", 0, "seed of the finite-shot sampler"),
+        Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05),
+        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
+              attribute="warn_period", on_change=_warn_period_changed),
+        Param("queue_depth", 0, "observation history: 0 keeps all (every observation answered, in order), "
+              "N > 0 keeps the newest N", minimum=0),
+        Param("mapping_file", "", "robot mapping YAML (a bare name is also looked up in the package's config "
+              "folder): typed observation topics in, the action's command out, safe command ('' = observation / "
+              "action)", attribute="mapping_file"),
+        Param("disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
+              "the greedy action differ by more than this (inf = never)", minimum=0.0, maximum=math.inf, live=True,
+              attribute="disagreement_threshold"),
+    )
+
     def __init__(self, **kwargs) -> None:
         super().__init__("policy_node", **kwargs)
-        self.checkpoint_path = declare(self, "checkpoint", "", "checkpoint JSON to load at start ('' = none)")
-        self.subscribe_model = declare(self, "subscribe_model", True, "take new models from cq2l/policy_model")
-        self.shots = declare(self, "shots", 0, "measurements per observable for the readout (0 = exact)", minimum=0)
-        noise = declare(self, "noise", "", "noise model of the circuits, as `cq2l evaluate --noise` "
-                        "(e.g. depol1=0.001,depol2=0.01,damping=0.001,readout=0.02, or a JSON/YAML file; '' = none)")
-        try:
-            self.noise = parse_noise(noise) if noise else None
-        except NoiseError as err:
-            raise ValueError(f"parameter noise: {err}") from None
-        self.publish_q_values = declare(self, "publish_q_values", True, "also publish q_values for each answer")
-        seed = declare(self, "seed", 0, "seed of the finite-shot sampler")
-        period = declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05)
-        self.warn_period = declare(self, "warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0)
-        depth = declare(self, "queue_depth", 0,
-                        "observation history: 0 keeps all (every observation answered, in order), "
-                        "N > 0 keeps the newest N", minimum=0)
+        values = declare_parameters(self, self.PARAMETERS)
+        seed, period, depth = values["seed"], values["diagnostics_period"], values["queue_depth"]
         io_qos = OBSERVATION_QOS if depth == 0 else QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-        self.mapping_file = declare(self, "mapping_file", "", "robot mapping YAML (a bare name is also looked "
-                                    "up in the package's config folder): typed observation topics in, the action's "
-                                    "command out, safe command ('' = observation / action)")
-        self.disagreement_threshold = declare(
-            self, "disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
-            "the greedy action differ by more than this (inf = never)")
-        if not self.disagreement_threshold >= 0:  # NaN fails too
-            raise ValueError(f"parameter disagreement_threshold: must be >= 0, got {self.disagreement_threshold!r}")
         self.mapping = None
         if self.mapping_file:
             from cq2l_ros.robot.mapping import MappingError, RobotMapping
