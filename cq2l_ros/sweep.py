@@ -262,6 +262,8 @@ def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str
         held_out = None
         if first.select != "none":
             data, held_out, described = _hold_out(data, first.holdout, described)
+        for _, args in ready:
+            args.resolved_task = first.resolved_task  # the dataset's task (a bag may carry its own) for every member
         learners = [Learner(train_config(args, env_id)) for _, args in ready]
     except (CliError, ValueError) as err:
         return {"error": f"cq2l train: error: {err}", "members": outcomes}

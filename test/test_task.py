@@ -354,3 +354,14 @@ def test_exported_programs_apply_the_input_scale(tmp_path, obs_dim, encoding):
 def test_the_example_task_file_is_the_derived_task():
     example = TaskSpec.from_yaml(Path(__file__).resolve().parents[1] / "config" / "task_example.yaml")
     assert example == TaskSpec.from_dict({"name": "my_robot", "obs_dim": 7, "n_actions": 5})
+
+
+def test_vectorised_sweep_of_a_bag_carrying_its_task(tmp_path, capsys):
+    from cq2l_ros.cli import main
+
+    task = TaskSpec.from_dict({"name": "arm7", "obs_dim": 7, "n_actions": 5, "n_layers": 2})
+    bag = robot_bag(tmp_path / "bag", {"task": task.to_dict()})
+    assert main(["sweep", str(bag), "--seeds", "0:2", "--steps", "4", "--eval-every", "2", "--checkpoint-every", "2",
+                 "--vectorise", "--out", str(tmp_path / "sweep"), "--quiet"]) == 0, capsys.readouterr()
+    for seed in (0, 1):
+        assert Checkpoint.load(tmp_path / "sweep" / f"seed-{seed}" / "checkpoint.json").task.name == "arm7"
