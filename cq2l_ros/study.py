@@ -80,6 +80,7 @@ class LearnerPlan:
     name: str
     configs: tuple[Config, ...]
     kind: str = "cq2l"  # "cq2l": cq2l train --learner NAME; "d3rlpy": peers.d3rlpy_cql
+    group: str = "quantum"  # the part it runs in (parts stay within two hours)
 
 
 ALPHAS = ("0.25", "1.0", "4.0")
@@ -92,10 +93,10 @@ LEARNERS: tuple[LearnerPlan, ...] = (
     LearnerPlan("cq2l_d", _ALPHA_GRID),
     LearnerPlan("cq2l_c", _INPUT_GRID),
     LearnerPlan("vqdqn", _INPUT_GRID),
-    LearnerPlan("cql_mlp", _ALPHA_GRID),
-    LearnerPlan("cq2l_single", _ALPHA_GRID),
-    LearnerPlan("bc", tuple((("--batch-size", b),) for b in ("16", "64", "256"))),
-    LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy"),
+    LearnerPlan("cql_mlp", _ALPHA_GRID, group="classical"),
+    LearnerPlan("cq2l_single", _ALPHA_GRID, group="single-qubit"),
+    LearnerPlan("bc", tuple((("--batch-size", b),) for b in ("16", "64", "256")), group="classical"),
+    LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy", group="classical"),
 )
 
 
@@ -148,8 +149,9 @@ class StudyPlan:
     test_episodes: int = TEST_EPISODES
 
     def parts(self) -> list[Part]:
-        """One part per environment and dataset."""
-        return [Part(env, data) for env in self.envs for data in env.datasets]
+        """One part per environment, dataset and learner group."""
+        groups = list(dict.fromkeys(lp.group for lp in self.learners))
+        return [Part(env, data, group) for env in self.envs for data in env.datasets for group in groups]
 
 
 def part_name(env_id: str, dataset: str) -> str:
@@ -161,15 +163,25 @@ def part_name(env_id: str, dataset: str) -> str:
 
 @dataclass(frozen=True)
 class Part:
-    """One environment and dataset: the unit the study runs, resumes and reports."""
+    """One environment, dataset and learner group: the unit the study runs, resumes and reports."""
 
     env: EnvPlan
     dataset: DatasetPlan
+    group: str = ""  # "": every learner
+
+    @property
+    def data_name(self) -> str:
+        """e.g. ``cartpole/dqn-s1``: where its runs live, whatever the group."""
+        return part_name(self.env.env_id, self.dataset.name)
 
     @property
     def name(self) -> str:
-        """e.g. ``cartpole/dqn-s1``."""
-        return part_name(self.env.env_id, self.dataset.name)
+        """e.g. ``cartpole/dqn-s1/quantum``."""
+        return f"{self.data_name}/{self.group}" if self.group else self.data_name
+
+    def learners(self, plan: StudyPlan) -> list[LearnerPlan]:
+        """The learners of ``plan`` this part runs."""
+        return [lp for lp in plan.learners if not self.group or lp.group == self.group]
 
 
 @dataclass(frozen=True)
@@ -296,9 +308,9 @@ def part_runs(plan: StudyPlan, part: Part, bag: str, skip: Iterable[str] = ()) -
     candidate_every = max(eval_every, steps // plan.candidates // eval_every * eval_every)
     skipped = set(skip)
     return [
-        RunSpec(part.name, part.env.env_id, part.dataset.name, bag, lp.name, lp.kind, config, seed, steps,
+        RunSpec(part.data_name, part.env.env_id, part.dataset.name, bag, lp.name, lp.kind, config, seed, steps,
                 part.env.base_flags, eval_every, plan.eval_episodes, candidate_every, plan.candidates)
-        for lp in plan.learners if lp.name not in skipped for config in lp.configs for seed in plan.seeds
+        for lp in part.learners(plan) if lp.name not in skipped for config in lp.configs for seed in plan.seeds
     ]
 
 
@@ -638,7 +650,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     folder = workdir / "parts" / part.name
     manifest_path = folder / "manifest.json"
     started = time.perf_counter()
-    skip = unavailable_learners(plan)
+    skip = {k: v for k, v in unavailable_learners(plan).items() if k in {lp.name for lp in part.learners(plan)}}
     for name, reason in skip.items():
         log(f"  skipping learner {name}: {reason}")
     bag = str(part.dataset.path(workdir / "datasets"))
@@ -649,7 +661,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode
     tested = test_returns(records, part.env.env_id, plan.test_episodes, folder / "test_returns.json", jobs, log)
     manifest = {"part": part.name, "env_id": part.env.env_id, "dataset": part.dataset.name, "bag": bag,
-                "runs": len(runs), "learners": [lp.name for lp in plan.learners if lp.name not in skip],
+                "runs": len(runs), "learners": [lp.name for lp in part.learners(plan) if lp.name not in skip],
                 "skipped_learners": skip, "seeds": list(plan.seeds), "steps": part.env.steps,
                 "test_episodes": plan.test_episodes, "records": sorted(r["folder"] for r in records),
                 "wall_seconds": round(time.perf_counter() - started, 1),
@@ -731,7 +743,9 @@ def collect_rows(workdir: Path, parts: Sequence[str], reps: int = BOOTSTRAP_REPS
                                   "test_return": tested.get(c["path"])})
         for choice in choices:
             selections.append({**key, **choice, "test_return": tested.get(choice["path"])})
-        part_rows = [r for r in criterion if r["env_id"] == key["env_id"] and r["dataset"] == key["dataset"]]
+    for env_id, dataset in sorted({(r["env_id"], r["dataset"]) for r in criterion}):
+        key = {"env_id": env_id, "dataset": dataset}
+        part_rows = [r for r in criterion if r["env_id"] == env_id and r["dataset"] == dataset]
         for learner in [None, *sorted({r["learner"] for r in part_rows})]:
             rows = [r for r in part_rows if learner is None or r["learner"] == learner]
             for crit in ("fqe", "td", "validation_return"):
@@ -993,10 +1007,10 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
 # ---- estimate ---------------------------------------------------------------------------
 
 
-def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, int] = (200, 600),
+def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, int, int] = (50, 200, 1000),
              log: Callable[[str], None] = print) -> list[dict]:
     """Measure, per environment and learner, on a small random-policy bag: the cost of an
-    update (two short real runs, their difference), of a greedy step one episode at a time (the
+    update (short real runs after a warm-up run: the difference of the last two), of a greedy step one episode at a time (the
     validation curve) and batched (the test phase), and of FQE on a held-out set of the size a
     100,000-step dataset holds out. Extrapolate each part at ``jobs`` runs at a time, with every
     episode at the task's step limit (an upper bound). One row per part.
@@ -1034,6 +1048,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
                 score(q_values, big_held_out, "fqe", 0.99)
                 fqe_s = time.perf_counter() - t0
                 obs = train.obs[:64]
+                q_values(obs[:1])  # warm-up: first calls load kernels
                 t0 = time.perf_counter()
                 for row in obs:
                     q_values(row[None, :])
@@ -1041,7 +1056,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
                 t0 = time.perf_counter()
                 q_values(np.repeat(obs, 2, axis=0)[:100])
                 batched = time.perf_counter() - t0
-            update_s = max(0.0, (seconds[1] - seconds[0]) / (probe_steps[1] - probe_steps[0]))
+            update_s = max(0.0, (seconds[2] - seconds[1]) / (probe_steps[2] - probe_steps[1]))
             costs[lp.name] = {"update_s": update_s, "fqe_s": fqe_s, "step_s": single / len(obs) + 2e-5,
                               "batch_step_s": batched / 100 + 2e-5}  # + a gymnasium step
             log(f"  {env.env_id} {lp.name}: {update_s * 1e3:.2f} ms/update, FQE {fqe_s:.1f}s on "
@@ -1053,7 +1068,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
         horizon = env_spec(part.env.env_id).max_episode_steps
         run_s = test_s = 0.0
         runs = 0
-        for lp in learners:
+        for lp in [lp for lp in part.learners(plan) if lp.name not in skip]:
             c = per_env[part.env.env_id][lp.name]
             n = len(lp.configs) * len(plan.seeds)
             runs += n
@@ -1079,8 +1094,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "beside), test episodes played only after every choice. Runs in parts (one environment and dataset "
         "each), resumable: a finished run or part is not run again.")
     p.add_argument("--part", action="append", default=[], metavar="NAME",
-                   help="run only this part (e.g. cartpole/dqn-s1) or every part of an environment (cartpole); "
-                   "repeatable (default: every part, one after another)")
+                   help="run only this part (e.g. cartpole/dqn-s1/quantum) or every part under a prefix "
+                   "(cartpole/dqn-s1, cartpole); repeatable (default: every part, one after another)")
     p.add_argument("--list", action="store_true", help="list the parts and their run counts, then exit")
     p.add_argument("--estimate", action="store_true", help="measure a short run of each learner and print the "
                    "estimated wall time of each part, then exit")
@@ -1102,12 +1117,18 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def select_parts(plan: StudyPlan, names: Sequence[str]) -> list[Part]:
-    """The parts named (a part's name, or an environment's short name for all of its parts)."""
+    """The parts named: a part's name (``cartpole/dqn-s1/quantum``), or a prefix of names for
+    every part under it (``cartpole/dqn-s1``, ``cartpole``).
+    """
     parts = plan.parts()
     if not names:
         return parts
-    chosen = [p for p in parts if any(p.name == n or p.name.split("/")[0] == n for n in names)]
-    unknown = [n for n in names if not any(p.name == n or p.name.split("/")[0] == n for p in parts)]
+
+    def matches(part: Part, name: str) -> bool:
+        return part.name == name or part.name.startswith(name.rstrip("/") + "/")
+
+    chosen = [p for p in parts if any(matches(p, n) for n in names)]
+    unknown = [n for n in names if not any(matches(p, n) for p in parts)]
     if unknown:
         raise ValueError(f"unknown part {unknown[0]!r}; parts: {', '.join(p.name for p in parts)}")
     return chosen

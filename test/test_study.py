@@ -143,6 +143,10 @@ def test_every_learner_gets_the_same_budget() -> None:
 
 def test_select_parts_by_environment_or_name() -> None:
     plan = _tiny_plan("unused")
-    assert [p.name for p in study.select_parts(plan, ["cartpole"])] == ["cartpole/quick"]
+    assert [p.name for p in study.select_parts(plan, ["cartpole"])] == ["cartpole/quick/quantum"]
+    assert study.select_parts(plan, ["cartpole/quick"]) == study.select_parts(plan, ["cartpole/quick/quantum"])
+    full = study.StudyPlan(plan.envs)  # every learner: one part per learner group
+    assert [p.name for p in full.parts()] == [f"cartpole/quick/{g}" for g in ("quantum", "classical", "single-qubit")]
+    assert sorted(lp.name for p in full.parts() for lp in p.learners(full)) == sorted(lp.name for lp in study.LEARNERS)
     with pytest.raises(ValueError, match="unknown part"):
         study.select_parts(plan, ["acrobot"])
