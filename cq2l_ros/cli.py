@@ -844,6 +844,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_demo)
     _add_interchange_parsers(sub)
+    from cq2l_ros.robot.cli import add_parser as add_robot_transitions_parser
+
+    add_robot_transitions_parser(sub)
     return parser
 
 

@@ -365,3 +365,10 @@ def test_vectorised_sweep_of_a_bag_carrying_its_task(tmp_path, capsys):
                  "--vectorise", "--out", str(tmp_path / "sweep"), "--quiet"]) == 0, capsys.readouterr()
     for seed in (0, 1):
         assert Checkpoint.load(tmp_path / "sweep" / f"seed-{seed}" / "checkpoint.json").task.name == "arm7"
+
+
+def test_cq2l_lists_robot_transitions():
+    from cq2l_ros.cli import build_parser
+
+    args = build_parser().parse_args(["robot-transitions", "bag", "--mapping", "m.yaml", "-o", "out"])
+    assert args.func.__name__ == "cmd_robot_transitions"
