@@ -153,7 +153,7 @@ def test_trainer_publish_every_and_the_gate_are_live(graph, tmp_path):
     models = []
     graph.node("listener").create_subscription(String, "cq2l/policy_model", models.append, MODEL_QOS)
     client = ParamClient(graph, "trainer_node")
-    assert graph.spin_until(lambda: trainer.learner.updates >= 20)
+    assert graph.spin_until(lambda: trainer.learner.updates >= 20, 120)  # the first update may compile kernels
     assert models == []  # publish_every = 10**9: nothing yet
 
     refused = client.set(publish_every=0)
@@ -164,7 +164,7 @@ def test_trainer_publish_every_and_the_gate_are_live(graph, tmp_path):
     assert client.get("env_id") == "CartPole-v0" and client.get("max_updates") == 0
 
     assert client.set(publish_every=7).successful
-    assert graph.spin_until(lambda: len(models) >= 2)
+    assert graph.spin_until(lambda: len(models) >= 2, 30)
     assert all(Checkpoint.from_json(m.data).metadata["updates"] % 7 == 0 for m in models)
 
     assert trainer.gate is None
