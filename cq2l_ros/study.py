@@ -643,9 +643,10 @@ def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file:
 
 
 def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Callable[[str], None] = print,
-             vectorise: bool = True) -> dict:
+             vectorise: bool = True, datasets: Path | None = None) -> dict:
     """Tune (circuits of one shape as vectorised groups unless ``vectorise`` is false), choose,
-    test one part; writes ``parts/<part>/manifest.json`` and returns it.
+    test one part; writes ``parts/<part>/manifest.json`` and returns it. Bags are made under
+    ``datasets`` (default ``workdir/datasets``) when missing.
     """
     folder = workdir / "parts" / part.name
     manifest_path = folder / "manifest.json"
@@ -653,7 +654,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     skip = {k: v for k, v in unavailable_learners(plan).items() if k in {lp.name for lp in part.learners(plan)}}
     for name, reason in skip.items():
         log(f"  skipping learner {name}: {reason}")
-    bag = str(part.dataset.path(workdir / "datasets"))
+    bag = str(part.dataset.path(datasets or workdir / "datasets"))
     runs = part_runs(plan, part, bag, skip)
     records = tune(runs, workdir, jobs, log, vectorise)
     configs = {lp.name: [config_label(c) for c in lp.configs] for lp in plan.learners}
@@ -1107,6 +1108,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--workdir", help="datasets, runs and part manifests (default runs/reproduce; --quick: "
                    "runs/reproduce_quick)")
     p.add_argument("--out", help="CSV, figures and README (default docs/results; --quick: WORKDIR/results)")
+    p.add_argument("--datasets", help="root of the dataset bags (python -m cq2l_ros.datasets --root); missing ones "
+                   "are collected there (default WORKDIR/datasets)")
     p.add_argument("--no-figures", action="store_true", help="write the CSVs and README only")
     p.add_argument("--no-vectorise", action="store_true", help="train every run alone (default: circuits of one "
                    "shape train as vectorised groups, as cq2l sweep --vectorise)")
@@ -1174,7 +1177,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         for i, part in enumerate(parts, 1):
             log(f"part {i}/{len(parts)}: {part.name}")
             # The smoke run's runs are too short for stacking to pay for its set-up.
-            run_part(plan, part, workdir, args.jobs, log, not (args.no_vectorise or args.quick))
+            run_part(plan, part, workdir, args.jobs, log, not (args.no_vectorise or args.quick),
+                     Path(args.datasets) if args.datasets else None)
     names = [p.name for p in parts] if args.quick else finished_parts(workdir)
     result = write_results(workdir, out, names, not args.no_figures, log)
     result["wall_seconds"] = round(time.perf_counter() - started, 1)

@@ -32,13 +32,15 @@ def _import_d3rlpy() -> Any:
 
 
 def unavailable() -> str | None:
-    """Why the peer cannot run here (``None`` when d3rlpy and torch import)."""
-    try:
-        import torch  # noqa: F401
+    """Why the peer cannot run here (``None`` when d3rlpy and torch are installed). Looks them
+    up without importing them: a study forks its workers after asking, and torch is better
+    started in the process that uses it.
+    """
+    import importlib.util
 
-        _import_d3rlpy()
-    except ImportError as err:
-        return f"d3rlpy is not installed ({err.name}): {INSTALL}"
+    for name in ("torch", "d3rlpy"):
+        if importlib.util.find_spec(name) is None:
+            return f"{name} is not installed: {INSTALL}"
     return None
 
 
