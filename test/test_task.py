@@ -55,6 +55,8 @@ def test_more_inputs_than_qubits_upload_every_input_and_round_trip():
     learner.init_from_data(obs)
     loaded = Checkpoint.from_json(learner.checkpoint().to_json())
     np.testing.assert_array_equal(GreedyPolicy(loaded).q_values(obs), learner.q_values(obs))
+    # one observation: the fused ensemble's path, the same values
+    np.testing.assert_allclose(GreedyPolicy(loaded).q_values(obs[0]), learner.q_values(obs[0]), rtol=0, atol=1e-12)
     moved = obs.copy()
     moved[:, 10] += 1.0  # the last input (second group) changes the answer
     assert not np.allclose(learner.q_values(moved), learner.q_values(obs))
