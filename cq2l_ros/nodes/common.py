@@ -198,33 +198,6 @@ def _on_set_parameters(node: Node, table: dict[str, Param], params: list[Paramet
     return SetParametersResult(successful=True)
 
 
-def declare(
-    node: Node,
-    name: str,
-    default: Any,
-    description: str,
-    read_only: bool = True,
-    minimum: float | None = None,
-    maximum: float | None = None,
-    additional: str = "",
-) -> Any:
-    """Declare one parameter with a descriptor (and range) and return its value.
-
-    A parameter declared here is read-only unless ``read_only=False`` (and then a set is
-    stored but nothing reads it again: live parameters belong in a ``Param`` table).
-    A value of the wrong type or outside the range is a ``ValueError`` with a one-line reason.
-    """
-    spec = Param(name, default, description, minimum=minimum, maximum=maximum)
-    descriptor = spec.descriptor()
-    descriptor.read_only = read_only
-    descriptor.additional_constraints = additional
-    kind = Parameter.Type.STRING_ARRAY if spec.type == Parameter.Type.STRING_ARRAY else default
-    value = _declare(node, name, kind, descriptor, (minimum, maximum)).value
-    if spec.type == Parameter.Type.STRING_ARRAY:
-        return list(value) if value is not None else []
-    return value
-
-
 #: How a parameter type is named in errors.
 _TYPE_NAMES = {
     Parameter.Type.BOOL: "a bool (true/false)", Parameter.Type.INTEGER: "an integer",
@@ -301,9 +274,10 @@ def node_help(node_factory: Callable[..., Node]) -> str:
     description), from the same ``PARAMETERS`` table the node declares.
     """
     module = sys.modules.get(getattr(node_factory, "__module__", ""))
-    program = (module.__name__ if module else "node").rsplit(".", 1)[-1]
     doc = (module.__doc__ or "").strip() if module else ""
-    summary = doc.split("\n\n")[0].split(": ", 1)[-1].replace("\n", " ") if doc else ""
+    head, _, summary = doc.split("\n\n")[0].partition(": ")  # "policy_node: answers ..."
+    program = head if summary and " " not in head else getattr(node_factory, "__name__", "node")
+    summary = summary.replace("\n", " ")
     summary = summary[:1].upper() + summary[1:]
     lines = [f"usage: {program} [-h] [--ros-args -p NAME:=VALUE ... --params-file FILE -r FROM:=TO ...]", ""]
     if summary:
