@@ -46,6 +46,24 @@ def stack_key(config: LearnerConfig) -> tuple | None:
     return config.env_id, config.n_layers, config.encoding, config.batch_size
 
 
+def keep_freed_memory() -> bool:
+    """Ask glibc's malloc to keep freed blocks of up to 64 MiB for reuse (``mallopt``), instead
+    of handing each back to the kernel: a stacked update allocates arrays of about 1 MiB
+    (gates and kept states of S x B rows), and with the defaults every call mapped them afresh
+    and paid a page fault per 4 KiB (here: 1.3 ms of the 1.6 ms forward pass at S = 10, 0.35 ms
+    without). Process-wide and harmless; False where there is no glibc.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+        return all(libc.mallopt(option, value) == 1 for option, value in (
+            (m_mmap_threshold, 64 << 20), (m_trim_threshold, 256 << 20), (m_top_pad, 64 << 20)))
+    except (OSError, AttributeError):
+        return False
+
+
 def _slots(learner: Learner) -> tuple[str, str]:
     return ("A", "B") if learner.config.double_q else ("online", "target")
 
@@ -68,6 +86,8 @@ class StackedLearner:
                 raise ValueError("stacked members must start from the same update count")
         circuit = first.networks[_slots(first)[0]].circuit
         self.kernels = circuit.kernels
+        if self.kernels is not None:
+            keep_freed_memory()
         self._circuit = circuit
         self._arctan = first.networks[_slots(first)[0]].encoding == "arctan"
         self._scale = getattr(first.networks[_slots(first)[0]], "input_scale", None)

@@ -540,6 +540,95 @@ def double_q_loss(q_s, q_next_x, q_next_y, actions, rewards, terminated, gamma, 
     return td_sum / batch, gap_sum / batch, q_sum / (batch * count), dq
 
 
+# Cephes' sin/cos (sin.c): pi/2 in three parts for the reduction, minimax polynomials on
+# [-pi/4, pi/4]. Within an ulp of libm, and branch-free, so LLVM vectorises the loop of the
+# stacked update's S x B x L x n half-angles (the library calls were two thirds of its gates).
+_PIO2 = (1.57079625129699707031, 7.54978941586159635335e-8, 5.39030285815811905290e-15)
+_SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+        -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+        2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+
+
+@nb.njit(**_JIT)
+def _half_cos_sin(angles, cos_out, sin_out):
+    """``cos(t / 2)``, ``sin(t / 2)`` of the flat ``angles`` into ``cos_out``, ``sin_out``
+    (libm's where ``|t| > 2**20`` or not finite, beyond the reduction's accuracy).
+    """
+    for i in range(angles.shape[0]):
+        x = angles[i] * 0.5
+        k = math.floor(x * 0.63661977236758134308 + 0.5)  # nearest multiple of pi/2
+        z = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
+        zz = z * z
+        ps = (((((_SIN[0] * zz + _SIN[1]) * zz + _SIN[2]) * zz + _SIN[3]) * zz + _SIN[4]) * zz + _SIN[5])
+        pc = (((((_COS[0] * zz + _COS[1]) * zz + _COS[2]) * zz + _COS[3]) * zz + _COS[4]) * zz + _COS[5])
+        sz = z + z * zz * ps
+        cz = 1.0 - 0.5 * zz + zz * zz * pc
+        quadrant = int(k - 4.0 * math.floor(k * 0.25))  # k mod 4, also for negative k
+        odd = quadrant & 1
+        cos_sign = 1.0 - 2.0 * (((quadrant + 1) >> 1) & 1)
+        sin_sign = 1.0 - 2.0 * ((quadrant >> 1) & 1)
+        cos_out[i] = cos_sign * (sz if odd else cz)
+        sin_out[i] = sin_sign * (cz if odd else sz)
+    for i in range(angles.shape[0]):
+        if not abs(angles[i]) <= 1048576.0:
+            cos_out[i], sin_out[i] = math.cos(angles[i] / 2), math.sin(angles[i] / 2)
+
+
+@nb.njit(**_JIT)
+def _stacked_fused_gates(units, net, enc, block):
+    """``_fused_gates`` for rows in blocks of ``block`` consecutive rows of one network (the
+    stacked update's layout): each block's rotation is loaded once and the gate built in real
+    arithmetic over the block's rows, the half-angle cosines and sines from ``_half_cos_sin``.
+    The same gates to an ulp: ``(a + ib) c`` and ``(a + ib)(-i s)`` are ``ac + ibc`` and
+    ``bs - ias`` exactly; only the cosines and sines round differently.
+    """
+    rows, stages, n = net.shape[0], units.shape[1], units.shape[2]
+    gr = np.empty((stages, n, 2, 2, rows))
+    gi = np.empty((stages, n, 2, 2, rows))
+    cos_half = np.empty((rows, stages - 1, n))
+    sin_half = np.empty((rows, stages - 1, n))
+    _half_cos_sin(enc.reshape(-1), cos_half.reshape(-1), sin_half.reshape(-1))
+    for s in range(stages):
+        for q in range(n):
+            for start in range(0, rows, block):
+                u = units[net[start], s, q]
+                ar, ai, br, bi = u[0, 0].real, u[0, 0].imag, u[0, 1].real, u[0, 1].imag
+                cr, ci, dr, di = u[1, 0].real, u[1, 0].imag, u[1, 1].real, u[1, 1].imag
+                for r in range(start, start + block):
+                    if s == 0:
+                        gr[s, q, 0, 0, r], gi[s, q, 0, 0, r] = ar, ai
+                        gr[s, q, 0, 1, r], gi[s, q, 0, 1, r] = br, bi
+                        gr[s, q, 1, 0, r], gi[s, q, 1, 0, r] = cr, ci
+                        gr[s, q, 1, 1, r], gi[s, q, 1, 1, r] = dr, di
+                    else:
+                        c, sn = cos_half[r, s - 1, q], sin_half[r, s - 1, q]
+                        # M = U RX: m00 = u00 c + u01 (-i s), m01 = u00 (-i s) + u01 c, ...
+                        gr[s, q, 0, 0, r], gi[s, q, 0, 0, r] = ar * c + bi * sn, ai * c - br * sn
+                        gr[s, q, 0, 1, r], gi[s, q, 0, 1, r] = ai * sn + br * c, bi * c - ar * sn
+                        gr[s, q, 1, 0, r], gi[s, q, 1, 0, r] = cr * c + di * sn, ci * c - dr * sn
+                        gr[s, q, 1, 1, r], gi[s, q, 1, 1, r] = ci * sn + dr * c, di * c - cr * sn
+    return gr, gi, cos_half, sin_half
+
+
+@nb.njit(**_JIT)
+def _stacked_forward(phi, lam, net, obs, arctan, cz, signs, keep, block):
+    """``q_forward`` with ``_stacked_fused_gates`` (rows in blocks of ``block`` of one network)."""
+    units = rotations(phi)
+    n = units.shape[2]
+    gr, gi, cos_half, sin_half = _stacked_fused_gates(units, net, encoding_angles(lam, net, obs, arctan), block)
+    sr, si, hist_r, hist_i = _evolve(gr, gi, cz, n, keep)
+    rows, dim, count = net.shape[0], sr.shape[0], signs.shape[1]
+    out = np.zeros((rows, count))
+    for j in range(dim):
+        for a in range(count):
+            sign = signs[j, a]
+            if sign != 0.0:
+                for r in range(rows):
+                    out[r, a] += sign * (sr[j, r] * sr[j, r] + si[j, r] * si[j, r])
+    return out, (gr, gi, cos_half, sin_half), (sr, si, hist_r, hist_i)
+
+
 @nb.njit(**_JIT)
 def stacked_update(phi, lam, nu, x_slot, double_q, obs, next_obs, actions, rewards, terminated, gamma, alpha, delta,
                    arctan, cz, signs):
@@ -584,7 +673,7 @@ def stacked_update(phi, lam, nu, x_slot, double_q, obs, next_obs, actions, rewar
                 if double_q[m]:
                     rows[next_x_row[m] + b, q] = next_obs[m, b, q]
     kept = members * batch
-    expectations, gates, states = q_forward(phi, lam, net, rows, arctan, cz, signs, kept)
+    expectations, gates, states = _stacked_forward(phi, lam, net, rows, arctan, cz, signs, kept, batch)
     stats = np.empty((members, 3))
     dq = np.empty((kept, count))
     q_s, q_next_x, q_next_y = np.empty((batch, count)), np.empty((batch, count)), np.empty((batch, count))
