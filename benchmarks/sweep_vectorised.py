@@ -12,8 +12,9 @@ runs alone), process start, kernel cache load, evaluations and files included. T
   selection over 5 candidates), whose per-member evaluations and selection are not stacked.
 
 The sizes are interleaved within each repeat (1, 2, 5, 10, 1, 2, ...) and each figure is the
-median over the repeats; ``ratio`` is the median time of S members over that of one run (the
-goal: S = 10 within 3x). Run it alone on a quiet machine: it times wall clock.
+median over the repeats; ``ratio_to_one_run`` is the median time of S members over that of one
+run (the goal: S = 10 within 3x); ``update_*`` are the same for the updates alone (the members'
+``train_seconds`` summed). Run it alone on a quiet machine: it times wall clock.
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ SETTINGS = {
     "training": ["--eval-every", "0", "--eval-episodes", "1", "--select", "none"],
     "default": [],
 }
+
+
+def update_seconds(out: Path) -> float:
+    """The updates' share of a sweep: the sum of its members' ``train_seconds`` (for a stacked
+    group, each member holds its share of the group's update time)."""
+    return sum(json.loads(p.read_text())["train_seconds"] for p in out.glob("*/result.json"))
 
 
 def sweep_seconds(bag: Path, out: Path, members: int, steps: int, extra: list[str]) -> float:
@@ -55,6 +62,7 @@ def main() -> int:
     sizes = [int(s) for s in args.members.split(",")]
     chosen = args.settings.split(",")
     times: dict[str, dict[int, list[float]]] = {name: {s: [] for s in sizes} for name in chosen}
+    updates: dict[str, dict[int, list[float]]] = {name: {s: [] for s in sizes} for name in chosen}
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / "bag"
         subprocess.run(CQ2L + ["collect", "--env", "CartPole-v0", "--policy", "random", "--steps", "3000",
@@ -68,15 +76,19 @@ def main() -> int:
                     out = Path(tmp) / f"{name}-{size}-{repeat}"
                     seconds = sweep_seconds(bag, out, size, args.steps, SETTINGS[name])
                     times[name][size].append(seconds)
-                    print(f"repeat {repeat}, {name}, S={size}: {seconds:.1f} s", file=sys.stderr)
+                    updates[name][size].append(update_seconds(out))
+                    print(f"repeat {repeat}, {name}, S={size}: {seconds:.1f} s (updates {updates[name][size][-1]:.1f} s)",
+                          file=sys.stderr)
     report: dict = {"env": "CartPole-v0", "steps": args.steps, "repeats": args.repeats, "threads": 1,
                     "command": "CQ2L_THREADS=1 python benchmarks/sweep_vectorised.py " + " ".join(sys.argv[1:]),
                     "settings": {name: " ".join(SETTINGS[name]) or "cq2l train defaults" for name in chosen}}
     for name in chosen:
-        one = statistics.median(times[name][sizes[0]])
+        one, one_updates = statistics.median(times[name][sizes[0]]), statistics.median(updates[name][sizes[0]])
         report[name] = {str(s): {"median_s": round(statistics.median(times[name][s]), 2),
                                  "runs_s": [round(t, 2) for t in times[name][s]],
-                                 "ratio_to_one_run": round(statistics.median(times[name][s]) / one, 2)}
+                                 "ratio_to_one_run": round(statistics.median(times[name][s]) / one, 2),
+                                 "update_median_s": round(statistics.median(updates[name][s]), 2),
+                                 "update_ratio_to_one_run": round(statistics.median(updates[name][s]) / one_updates, 2)}
                         for s in sizes}
     print(json.dumps(report, indent=2))
     if args.json:

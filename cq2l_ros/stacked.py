@@ -2,8 +2,9 @@
 together.
 
 Each member is a ``Learner`` of its own (config, parameters, Adam state, learning-rate
-schedule, replay sampler with its own ``numpy`` Generator, seeded as a single run is), and
-ends where the same run made alone ends. What is shared is the computation: the members'
+schedule, replay sampler with its own ``numpy`` Generator, seeded as a single run is): it
+draws the same batches and ends where the same run made alone ends, to rounding (the compiled
+stacked pass rounds its cosines an ulp apart from libm's; ``test_stacked``). What is shared is the computation: the members'
 parameters live in stacked arrays ``(2, S, ...)`` (slot 0: A or the online network; slot 1: B
 or the target network) of which every member's networks hold views, so
 

@@ -33,8 +33,9 @@ def configs(members=MEMBERS):
 def visible(phi: np.ndarray) -> np.ndarray:
     """The angles but the last RZ per qubit: it commutes with the Z readout, so its gradient is 0
     up to rounding and Adam (through eps) turns that rounding into steps of ~1e-12 per update;
-    the compiled CQ2L/D member's softmax rounds differently from numpy's, so there they drift
-    apart by up to ~1e-10 in 200 updates without touching any Q-value.
+    the compiled stacked pass rounds its half-angle sines an ulp apart from libm (and the
+    CQ2L/D member's softmax from numpy's), so there they drift apart by up to ~1e-10 in 200
+    updates without touching any Q-value.
     """
     return np.concatenate([phi[:-1].ravel(), phi[-1, :, :2].ravel()])
 
