@@ -150,3 +150,26 @@ def test_select_parts_by_environment_or_name() -> None:
     assert sorted(lp.name for p in full.parts() for lp in p.learners(full)) == sorted(lp.name for lp in study.LEARNERS)
     with pytest.raises(ValueError, match="unknown part"):
         study.select_parts(plan, ["acrobot"])
+
+
+def test_d3rlpy_peer_trains_on_the_bag_and_saves_candidates(tmp_path: Path) -> None:
+    pytest.importorskip("d3rlpy", reason="d3rlpy is not installed (an optional peer: pip install -r requirements-d3rlpy.txt)")
+    from cq2l_ros.data.minari_io import read_datasets
+    from cq2l_ros.peers import d3rlpy_cql
+
+    data = read_datasets([_bag(tmp_path / "bag")], 4, 2).transitions
+    dataset = d3rlpy_cql.to_mdp_dataset(data, 2)
+    assert len(dataset.episodes) == len(data.episode_bounds())
+    seen: list[int] = []
+    saved = d3rlpy_cql.train(data, 2, 0, 20, 1.0, tmp_path / "run", 10, {10, 20},
+                             lambda updates, q_values: seen.append(updates))
+    assert seen == [10, 20] and [u for u, _ in saved] == [10, 20]
+    q_values = study.candidate_q_values(str(saved[-1][1]), 2)
+    assert q_values(data.obs[:5]).shape == (5, 2)
+    assert np.allclose(q_values(data.obs[:5]), d3rlpy_cql.q_values_of(_load(saved[-1][1]), 2)(data.obs[:5]))
+
+
+def _load(path: Path):
+    import d3rlpy
+
+    return d3rlpy.load_learnable(str(path), device="cpu:0")
