@@ -54,9 +54,8 @@ CANDIDATES = 5
 #: Validation episodes per curve point (the oracle rule reads these).
 EVAL_EPISODES = 10
 EVAL_POINTS = 20
-#: Bootstrap resamples of each summary CI (rliable's default), and of each curve point's band.
+#: Bootstrap resamples of each summary CI (rliable's default).
 BOOTSTRAP_REPS = 2000
-CURVE_REPS = 200
 
 #: Selection rules: the offline criteria, the oracle and no selection at all.
 RULES = ("fqe", "td", "oracle", "default")
@@ -387,8 +386,11 @@ def _cq2l_json(argv: list[str]) -> dict[str, Any]:
 
 
 def _read_curve(path: Path) -> dict[int, float]:
-    with path.open() as handle:
-        return {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(handle)}
+    """Validation return by update of a ``curve.csv``."""
+    from cq2l_ros.plotting import read_curve
+
+    curve = read_curve(path)
+    return {int(step): float(value) for step, value in zip(curve["step"], curve["mean_return"])}
 
 
 def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
@@ -807,28 +809,19 @@ def write_results(workdir: Path, out: Path, parts: Sequence[str] | None = None, 
     _write_csv(out / "correlation.csv", rows["correlation"], CORRELATION_COLUMNS)
     manifests = [load_part(workdir, p)[0] for p in parts]
     write_atomic(out / "parts.json", json.dumps(manifests, indent=1) + "\n")
+    from cq2l_ros.plotting import PlotError
+
     made: list[str] = []
     if figures:
         try:
             made = plot_results(workdir, out, rows)
-        except RuntimeError as err:
+        except PlotError as err:
             log(f"  figures skipped: {err}")
     write_atomic(out / "README.md", results_readme(rows, manifests, made))
     return {"parts": parts, "figures": made, "out": str(out)}
 
 
 # ---- figures ----------------------------------------------------------------------------
-
-
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as err:
-        raise RuntimeError("matplotlib is not installed: pip install -r requirements-study.txt") from err
-    return plt
 
 
 def _slug(text: str) -> str:
@@ -839,11 +832,9 @@ def plot_results(workdir: Path, out: Path, rows: dict[str, list[dict]]) -> list[
     """Learning curves, IQM with CIs, the ablation and criterion-vs-test scatters, as PNGs;
     the file names (relative to ``out``).
     """
-    import numpy as np
+    from cq2l_ros.plotting import plot_curves, plot_scatter, pyplot, read_curve
 
-    from cq2l_ros.protocol import interval_estimates
-
-    plt = _pyplot()
+    plt = pyplot()
     made = []
     summary = rows["summary"]
     datasets = sorted({(r["env_id"], r["dataset"]) for r in summary})
@@ -865,16 +856,10 @@ def plot_results(workdir: Path, out: Path, rows: dict[str, list[dict]]) -> list[
                 part = part_name(env_id, dataset)
                 path = workdir / "runs" / part / lrn / run["config"] / f"seed-{seed}" / "curve.csv"
                 if path.exists():
-                    curves.append(_read_curve(path))
-            if not curves:
-                continue
-            steps = sorted(set.intersection(*(set(c) for c in curves)))
-            values = np.array([[c[s] for s in steps] for c in curves])
-            est = [interval_estimates(values[:, j], reps=CURVE_REPS) for j in range(len(steps))]
-            ax.plot(steps, [e["iqm"] for e in est], label=learner, color=colours[learner])
-            ax.fill_between(steps, [e["ci_low"] for e in est], [e["ci_high"] for e in est], alpha=0.2,
-                            color=colours[learner])
-        ax.set(xlabel="update", ylabel="validation return (IQM, 95% CI)", title=f"{env_id} — {dataset}")
+                    curves.append(read_curve(path))
+            if curves:
+                plot_curves(ax, curves, label=learner, color=colours[learner])
+        ax.set(xlabel="update", ylabel="validation return (mean, 95% CI over seeds)", title=f"{env_id} — {dataset}")
         ax.legend(fontsize=7)
         name = f"curves_{_slug(part_name(env_id, dataset))}.png"
         fig.tight_layout()
@@ -927,7 +912,7 @@ def plot_results(workdir: Path, out: Path, rows: dict[str, list[dict]]) -> list[
             pts = [(r[crit], r["test_return"]) for r in rows["criterion"] if r["learner"] == learner
                    and r.get(crit) is not None and math.isfinite(r[crit]) and r["test_return"] is not None]
             if pts:
-                ax.scatter(*zip(*pts), s=8, alpha=0.6, color=colours[learner], label=learner)
+                plot_scatter(ax, *zip(*pts), label=learner).set_color(colours[learner])
         rho = [r["spearman"] for r in rows["correlation"] if r["learner"] == "all" and r["criterion"] == crit]
         ax.set(xlabel={"fqe": "FQE value (held-out episodes)", "td": "minus held-out TD error"}[crit],
                ylabel="test return", title=f"{crit}: Spearman per dataset " +
