@@ -95,7 +95,8 @@ LEARNERS: tuple[LearnerPlan, ...] = (
     LearnerPlan("cql_mlp", _ALPHA_GRID, group="classical"),
     LearnerPlan("cq2l_single", _ALPHA_GRID, group="single-qubit"),
     LearnerPlan("bc", tuple((("--batch-size", b),) for b in ("16", "64", "256")), group="classical"),
-    LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy", group="classical"),
+    # d3rlpy's update costs several times ours (torch on one thread): a part of its own.
+    LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy", group="d3rlpy"),
 )
 
 

@@ -146,7 +146,7 @@ def test_select_parts_by_environment_or_name() -> None:
     assert [p.name for p in study.select_parts(plan, ["cartpole"])] == ["cartpole/quick/quantum"]
     assert study.select_parts(plan, ["cartpole/quick"]) == study.select_parts(plan, ["cartpole/quick/quantum"])
     full = study.StudyPlan(plan.envs)  # every learner: one part per learner group
-    assert [p.name for p in full.parts()] == [f"cartpole/quick/{g}" for g in ("quantum", "classical", "single-qubit")]
+    assert [p.name for p in full.parts()] == [f"cartpole/quick/{g}" for g in ("quantum", "classical", "single-qubit", "d3rlpy")]
     assert sorted(lp.name for p in full.parts() for lp in p.learners(full)) == sorted(lp.name for lp in study.LEARNERS)
     with pytest.raises(ValueError, match="unknown part"):
         study.select_parts(plan, ["acrobot"])
