@@ -19,6 +19,15 @@ Phases, in this order, for each part (one environment and dataset):
 3. **test**: every candidate is played on the protocol's test episodes of its training seed
    (``TEST_EPISODES``), the only place the study reads them.
 
+Commands (``python -m cq2l_ros.study ARGS`` is the same as ``cq2l reproduce ARGS``)::
+
+    cq2l reproduce --list                                  # the parts and their run counts
+    cq2l reproduce --estimate --jobs 2                     # measured cost per learner, time per part
+    cq2l reproduce --part cartpole/dqn-s1/quantum --jobs 2 # one part (resumable), then docs/results/
+    cq2l reproduce --part cartpole --jobs 2                # every part of an environment, in turn
+    cq2l reproduce --report-only                           # rewrite docs/results/ from finished parts
+    cq2l reproduce --quick                                 # the smoke run (under runs/reproduce_quick)
+
 ``write_results`` then turns every finished part into ``runs.csv``, ``selections.csv``,
 ``summary.csv`` (IQM and 95% stratified-bootstrap CIs by ``protocol.interval_estimates``,
 fraction of seeds solved, per rule), ``criterion.csv`` and ``correlation.csv`` (Spearman of each
