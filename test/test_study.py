@@ -65,6 +65,7 @@ def tuned(tmp_path_factory: pytest.TempPathFactory):
         monkeypatch.setattr(selection, "FQEConfig", partial(selection.FQEConfig, iterations=10))
         runs = study.part_runs(plan, part, part.dataset.bag)
         records = study.tune(runs, root / "work", jobs=1, log=lambda _m: None, vectorise=True)
+        study.tune(runs[:1], root / "alone", jobs=1, log=lambda _m: None)  # the path of a run trained alone
         configs = {lp.name: [study.config_label(c) for c in lp.configs] for lp in plan.learners}
         choices = study.choose(records, configs)
         asked_while_choosing = list(asked)
