@@ -1,4 +1,4 @@
-"""Test isolation for DDS: a ROS domain of this test process's own, discovery on localhost only.
+"""Test isolation: a ROS domain of this test process's own, discovery on localhost only; one BLAS thread.
 
 Set before rclpy is imported anywhere, so every node of every test in this process (and the
 processes it starts) shares one domain that no other test process uses.
@@ -10,6 +10,13 @@ import os
 
 os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+# One BLAS/OpenMP thread per test process (and the processes it starts), as every entry point
+# of the package sets: the suite's small matrices gain nothing from more, and a test run beside
+# other work must not fight over the cores. Before numpy is imported anywhere.
+from cq2l_ros.threads import limit_threads  # noqa: E402
+
+limit_threads()
 
 # Property tests: a fixed example sequence by default, so a CI run is reproducible; set
 # CQ2L_HYPOTHESIS=explore to search new examples (and run it often before a release).
