@@ -265,8 +265,11 @@ def test_trainer_node_trains_a_task_file_and_policy_node_serves_it(tmp_path, tas
             bags=[str(bag)], task_file=str(task_file), min_transitions=1, subscribe=False, max_updates=20,
             publish_every=10, checkpoint_dir=str(tmp_path / "ckpt"))))
         assert trainer.task.name == "arm7" and trainer.get_parameter("env_id").value == "CartPole-v0"
-        assert graph.spin_until(lambda: trainer.finished and len(models) >= 2, 60)
+        # transient_local keeps the latest model for a late subscriber: the final one (20 updates)
+        assert graph.spin_until(lambda: trainer.finished and models
+                                and json.loads(models[-1])["metadata"]["updates"] == 20, 60)
         served = Checkpoint.from_json(models[-1])
+        assert served.metadata["updates"] == 20
         assert served.task.name == "arm7" and served.task.input_scale[1] > 10  # scale from the bag's data
         assert Checkpoint.load(tmp_path / "ckpt" / "checkpoint.json").task == served.task
 
