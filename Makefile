@@ -15,6 +15,7 @@ $(STAMP): requirements.txt setup.py
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -r requirements.txt
 	$(BIN)/python -m pip install --quiet --no-deps -e .
+	$(BIN)/cq2l warmup
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -754,7 +754,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a learner offline from bags")
     _add_dataset_args(p)
-    p.add_argument("--learner", help="cq2l, cq2l_d, cq2l_c, vqdqn, cql_mlp, cq2l_single (default cq2l; "
+    p.add_argument("--learner", help="cq2l, cq2l_d, cq2l_c, vqdqn, cql_mlp, cq2l_single, bc (default cq2l; "
                    "on --resume the checkpoint's)")
     p.add_argument("--steps", type=int, default=20_000, help="total updates; a linear schedule ends here (default 20000)")
     _add_learner_flags(p)
@@ -844,10 +844,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_demo)
     _add_interchange_parsers(sub)
+    p = sub.add_parser("warmup", help="compile the simulator's kernels into numba's on-disk cache (once per install)",
+                       description="Compile (or load from numba's cache) every kernel a run, a sweep and a served "
+                                   "policy use, so that no later run pays the compile. `make` runs it at set-up.")
+    p.set_defaults(func=cmd_warmup)
+    from cq2l_ros.plotting import add_parser as add_plot_parser
     from cq2l_ros.robot.cli import add_parser as add_robot_transitions_parser
+    from cq2l_ros.study import add_parser as add_reproduce_parser
 
     add_robot_transitions_parser(sub)
+    add_plot_parser(sub)
+    add_reproduce_parser(sub)
     return parser
+
+
+def cmd_warmup(args: argparse.Namespace) -> int:
+    """Fill numba's cache with the compiled kernels; print what each step took."""
+    from cq2l_ros.quantum.backend import selected_backend, warmup
+
+    times = warmup()
+    if not times:
+        print(f"backend {selected_backend()!r}: nothing to compile")
+        return 0
+    print(", ".join(f"{name} {seconds:.1f} s" for name, seconds in times.items()))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,9 +19,21 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_help_for_every_command():
-    for command in ("collect", "info", "train", "sweep", "evaluate", "bench", "demo"):
+    for command in ("collect", "info", "train", "sweep", "evaluate", "bench", "demo", "warmup", "plot", "reproduce",
+                    "robot-transitions", "export", "import-minari", "export-minari"):
         result = run_cli(command, "--help")
         assert result.returncode == 0 and "usage: cq2l " + command in result.stdout
+
+
+def test_warmup_reports_each_compiled_step(capsys):
+    from cq2l_ros.quantum.backend import selected_backend
+
+    assert main(["warmup"]) == 0
+    out = capsys.readouterr().out
+    if selected_backend() == "numba":
+        assert "update (double Q)" in out and "stacked update" in out
+    else:
+        assert "nothing to compile" in out
 
 
 def test_bad_bag_is_a_one_line_error_with_exit_2(tmp_path, capsys):
