@@ -88,3 +88,111 @@ def policy_actor(policy: GreedyPolicy, shots: int = 0, noise: NoiseModel | None 
         return lambda obs: int(policy.act(obs))
     rng = np.random.default_rng([SHOT_STREAM, seed])
     return lambda obs: int(np.argmax(policy.q_values(obs, shots, rng, noise)))
+
+
+#: A batched policy: ``(policy index per row (R,), observations (R, D)) -> actions (R,)``.
+BatchActor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class _CartPoleBatch:
+    """Gymnasium's ``CartPoleEnv.step`` (the Euler integrator) on many states at once: the
+    same float64 operations in the same order, elementwise (``test_evaluation_batched``
+    checks it against gymnasium step by step). Each episode starts from its gymnasium env's
+    own ``reset(seed=...)`` state.
+    """
+
+    def __init__(self, unwrapped) -> None:
+        self.env = unwrapped
+        e = unwrapped
+        self.force_mag, self.polemass_length, self.total_mass = e.force_mag, e.polemass_length, e.total_mass
+        self.gravity, self.length, self.masspole, self.tau = e.gravity, e.length, e.masspole, e.tau
+        self.x_threshold, self.theta_threshold = e.x_threshold, e.theta_threshold_radians
+
+    @staticmethod
+    def supports(unwrapped) -> bool:
+        """Whether ``unwrapped`` is a CartPoleEnv this batch reproduces (Euler, unit rewards)."""
+        from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+        return (type(unwrapped) is CartPoleEnv and unwrapped.kinematics_integrator == "euler"
+                and not getattr(unwrapped, "_sutton_barto_reward", False))
+
+    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(state', observations float32, terminated)`` of states ``(R, 4)`` and actions ``(R,)``."""
+        x, x_dot, theta, theta_dot = (np.ascontiguousarray(state[:, i]) for i in range(4))
+        force = np.where(actions == 1, self.force_mag, -self.force_mag)
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass))
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        x = x + self.tau * x_dot
+        x_dot = x_dot + self.tau * xacc
+        theta = theta + self.tau * theta_dot
+        theta_dot = theta_dot + self.tau * thetaacc
+        state = np.stack((x, x_dot, theta, theta_dot), axis=1)
+        terminated = ((x < -self.x_threshold) | (x > self.x_threshold)
+                      | (theta < -self.theta_threshold) | (theta > self.theta_threshold))
+        return state, state.astype(np.float32), terminated
+
+
+def evaluate_policies(
+    act: BatchActor,
+    env_id: str,
+    run_seeds: list[int],
+    episodes: int = 10,
+    split: str = protocol.VALIDATION,
+) -> list[EvalResult]:
+    """``evaluate_policy`` of several policies at once, policy ``p`` on the episodes of run
+    seed ``run_seeds[p]``: every episode of every policy is stepped together, with one call of
+    ``act`` per step over all live episodes (rows in policy order). The same returns as each
+    policy's own ``evaluate_policy`` when ``act`` gives each row the action the policy gives
+    that observation alone: the episodes, resets and dynamics are gymnasium's (CartPole's
+    step vectorised, the same arithmetic; other environments stepped one by one).
+    """
+    seeds = [protocol.episode_seeds(split, s, episodes) for s in run_seeds]
+    owners = np.repeat(np.arange(len(run_seeds)), episodes)
+    flat = [s for row in seeds for s in row]
+    if not flat:
+        return [EvalResult([]) for _ in run_seeds]
+    first = make_env(env_id)
+    limit = first.spec.max_episode_steps if first.spec is not None else None
+    batch = _CartPoleBatch(first.unwrapped) if _CartPoleBatch.supports(first.unwrapped) else None
+    envs = [first] if batch is not None else [first] + [make_env(env_id) for _ in flat[1:]]
+    returns = np.zeros(len(flat))
+    try:
+        observations = []
+        if batch is not None:
+            states = []
+            for seed in flat:
+                obs, _ = first.reset(seed=seed)
+                observations.append(obs)
+                states.append(np.array(first.unwrapped.state, dtype=np.float64))
+            state = np.array(states)
+        else:
+            observations = [env.reset(seed=seed)[0] for env, seed in zip(envs, flat)]
+        obs = np.asarray(observations, dtype=float)
+        live = np.arange(len(flat))
+        steps = 0
+        while live.size:
+            actions = np.asarray(act(owners[live], obs), dtype=np.int64)
+            steps += 1
+            if batch is not None:
+                state, new_obs, terminated = batch.step(state, actions)
+                rewards = np.ones(live.size)
+            else:
+                results = [envs[i].step(int(a)) for i, a in zip(live.tolist(), actions.tolist())]
+                new_obs = np.asarray([r[0] for r in results])
+                rewards = np.array([float(r[1]) for r in results])
+                terminated = np.array([bool(r[2]) or bool(r[3]) for r in results])
+            returns[live] += rewards
+            done = terminated | (limit is not None and steps >= limit)
+            keep = ~done
+            live = live[keep]
+            obs = np.asarray(new_obs[keep], dtype=float)
+            if batch is not None:
+                state = state[keep]
+    finally:
+        for env in envs:
+            env.close()
+    return [EvalResult(returns[owners == p].tolist()) for p in range(len(run_seeds))]

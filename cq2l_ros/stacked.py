@@ -26,13 +26,15 @@ the same batch size. Members step in lockstep, so they start from the same updat
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cq2l_ros import protocol
 from cq2l_ros.data.dataset import ReplayBuffer, Transitions
+from cq2l_ros.evaluation import EvalResult, evaluate_policies
 from cq2l_ros.learners import Learner, LearnerConfig, UpdateStats
 from cq2l_ros.qfunctions import QuantumQ
 from cq2l_ros.training import RunRecord, TrainResult, check_can_train
@@ -223,6 +225,74 @@ def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, 
     return Transitions.from_rows(rows[index], obs_dim)
 
 
+def members_actor(members: Sequence[Learner]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The greedy actions of many members at once, ``(member per row, observations) ->
+    actions``: each row the action ``members[p].act`` gives that observation alone. With the
+    compiled backend every member's policy networks run in one ``forward_rows`` pass (each
+    row computed as on its own, libm's cosines: the same Q-values to the bit); the numpy
+    backend asks each member row by row.
+    """
+    networks = [[m.networks[n] for n in m.policy_names] for m in members]
+    circuit = networks[0][0].circuit
+    if circuit.kernels is None:
+        def act_rows(owners: np.ndarray, obs: np.ndarray) -> np.ndarray:
+            return np.array([members[p].act(o) for p, o in zip(owners.tolist(), obs)], dtype=np.int64)
+
+        return act_rows
+    flat = [q for nets in networks for q in nets]
+    var_stack = np.ascontiguousarray(np.stack([q.params["phi"] for q in flat]), dtype=float)
+    lam = np.stack([q.params["lam"] for q in flat])
+    nu = np.stack([q.params["nu"] for q in flat])
+    first = np.cumsum([0] + [len(nets) for nets in networks])[:-1]
+    double = np.array([len(nets) == 2 for nets in networks])
+    net0 = flat[0]
+
+    def act(owners: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        obs = net0._scaled(np.asarray(obs, dtype=float))
+        second = double[owners]
+        net = np.concatenate([first[owners], first[owners[second]] + 1])
+        rows = np.concatenate([obs, obs[second]])
+        angles = lam[net] * rows[:, None, :]
+        if net0.encoding == "arctan":
+            angles = np.arctan(angles)
+        expectations, _ = circuit.forward_rows(var_stack, net, angles)
+        q = expectations * nu[net]
+        values = q[:len(owners)].copy()
+        if second.any():
+            values[second] = np.mean([values[second], q[len(owners):]], axis=0)
+        return np.argmax(values, axis=1)
+
+    return act
+
+
+class _StackedRecord(RunRecord):
+    """A member's ``RunRecord`` whose validation episodes were played with every member's
+    (``stacked_validation``), handed over before the update that asks for them.
+    """
+
+    pending: EvalResult | None = None
+
+    def validation(self) -> EvalResult:
+        """The result handed over, else the member's own episodes."""
+        result, self.pending = self.pending, None
+        return result if result is not None else super().validation()
+
+
+def stacked_validation(members: Sequence[Learner], episodes: int) -> list[EvalResult]:
+    """Every member's ``RunRecord.validation`` (its validation episodes of its own seed), all
+    played together (``evaluation.evaluate_policies``); the same returns.
+    """
+    playable = [i for i, m in enumerate(members) if m.task.gym_env_id is not None]
+    results = [EvalResult([float("nan")]) for _ in members]
+    if playable:
+        chosen = [members[i] for i in playable]
+        played = evaluate_policies(members_actor(chosen), chosen[0].config.env_id, [m.config.seed for m in chosen],
+                                   episodes, protocol.VALIDATION)
+        for i, result in zip(playable, played):
+            results[i] = result
+    return results
+
+
 def train_stacked(
     learners: Sequence[Learner],
     dataset: Transitions,
@@ -246,7 +316,7 @@ def train_stacked(
         check_can_train(learner, dataset, steps)
     stack = StackedLearner(learners)
     stack.init_from_data(dataset.obs)
-    records = [RunRecord(m, steps, eval_every, eval_episodes, path, checkpoint_every, meta, None, candidate_every,
+    records = [_StackedRecord(m, steps, eval_every, eval_episodes, path, checkpoint_every, meta, None, candidate_every,
                          keep_candidates) for m, path, meta in zip(stack.members, paths, metas)]
     rows = ReplayBuffer.of(dataset).transitions().to_rows(np.float64)
     batch_size, obs_dim = learners[0].config.batch_size, dataset.obs_dim
@@ -254,6 +324,9 @@ def train_stacked(
         t0 = time.perf_counter()
         stats = stack.update(sample_batches(stack.members, rows, obs_dim, batch_size))
         share = (time.perf_counter() - t0) / size
+        if (eval_every and stack.updates % eval_every == 0) or stack.updates == steps:  # as RunRecord asks
+            for record, result in zip(records, stacked_validation(stack.members, eval_episodes)):
+                record.pending = result
         for record, s in zip(records, stats):
             record.after_update(s, share)
     return [record.finish() for record in records]

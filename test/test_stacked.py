@@ -138,3 +138,26 @@ def test_warmup_compiles_what_a_run_and_a_sweep_use(monkeypatch):
     k = backend.kernels()
     for kernel in (k.q_update_forward, k.q_backward, k.double_q_loss, k.forward, k.backward, k.serve, k.stacked_update):
         assert kernel.signatures  # compiled (or loaded from the cache) for the types a run passes
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_stacked_validation_returns_what_each_member_returns_alone(monkeypatch, backend):
+    from cq2l_ros.evaluation import evaluate_policy
+    from cq2l_ros.stacked import members_actor, stacked_validation
+
+    monkeypatch.setenv("CQ2L_BACKEND", backend)
+    data = make_transitions(200)
+    members = [("cq2l", {"seed": 0}), ("vqdqn", {"seed": 3}), ("cq2l", {"seed": 4, "encoding": "arctan"})]
+    for group in (members[:2], members[2:]):
+        stack = StackedLearner([Learner(c) for c in configs(group)])
+        rows = ReplayBuffer.of(data).transitions().to_rows(np.float64)
+        for _ in range(30):  # policies that differ from their initial ones and from each other
+            stack.update(sample_batches(stack.members, rows, data.obs_dim, BATCH))
+        obs = make_transitions(50, seed=9).obs
+        owners = np.repeat(np.arange(stack.size), len(obs))
+        actions = members_actor(stack.members)(owners, np.tile(obs, (stack.size, 1)))
+        assert actions.tolist() == [m.act(o) for m in stack.members for o in obs]
+        together = stacked_validation(stack.members, 3)
+        for member, result in zip(stack.members, together):
+            alone = evaluate_policy(member.act, "CartPole-v0", 3, member.config.seed)
+            assert result.returns == alone.returns
