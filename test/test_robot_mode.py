@@ -344,7 +344,13 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
     # The log through the mapping: one transition per step that had its own command.
     transitions, counts = read_robot_bag(bag, MAPPING)
     assert counts.skipped_total == 0 and counts.beyond_tolerance == 0 and counts.episodes == 2
-    assert bridge.steps - summary["stale_command_ticks"] - 1 <= len(transitions) <= bridge.steps
+    # Before the first command the start state is published every tick; a command can reach the
+    # recorder before one of those repeats and so pair two of them (the robot had not moved yet).
+    assert bridge.steps - summary["stale_command_ticks"] - 1 <= len(transitions)
+    assert len(transitions) <= bridge.steps + summary["waiting_states"]
+    extra = len(transitions) - bridge.steps
+    if extra > 0:
+        assert np.array_equal(transitions.obs[:extra], transitions.next_obs[:extra])
     assert np.all(transitions.rewards == 1.0) and np.all(np.isin(transitions.actions, [0, 1]))
     ended = [r < 200 for r in summary["returns"]]  # else truncated at 200 steps
     assert counts.terminated == sum(ended)

@@ -364,6 +364,9 @@ class GymBridgeNode(Node):
         self.returns, self.latencies = [], []
         self.steps = self.episode = self.ticks = 0
         self.stale = 0  # ticks that held the last command: none newer had come since the previous tick
+        # The start state published again at each tick until a first command comes: a log may pair
+        # two of them with a command that reached the recorder before the bridge's next tick.
+        self.waiting_states = 0
         self.stale_per_episode: list[int] = []
         self.episode_stale = 0
         self.commands = self.rejected_commands = 0
@@ -414,6 +417,7 @@ class GymBridgeNode(Node):
                 self.finish()
                 return
             self._publish_joints()  # the start state, until a driver answers it
+            self.waiting_states += 1
             return
         self.state = "running"
         self.ticks += 1
@@ -462,7 +466,7 @@ class GymBridgeNode(Node):
                 "command_type": self.command_type, "episodes": len(self.returns), "steps": self.steps,
                 "ticks": self.ticks, "mean_return": float(np.mean(self.returns)) if self.returns else float("nan"),
                 "std_return": float(np.std(self.returns)) if self.returns else float("nan"),
-                "returns": self.returns, "stale_command_ticks": self.stale,
+                "returns": self.returns, "stale_command_ticks": self.stale, "waiting_states": self.waiting_states,
                 "stale_ticks_per_episode": self.stale_per_episode, "commands": self.commands,
                 "rejected_commands": self.rejected_commands, **pct,
                 "latency_max_ms": float(lat.max()) if lat.size else float("nan"),
