@@ -414,9 +414,12 @@ def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
     return common, {"--learner": run.learner, "--seed": str(run.seed), **dict(run.config)}
 
 
-def _train_cq2l(run: RunSpec, out: Path) -> None:
+def _train_cq2l(run: RunSpec, out: Path) -> float:
+    """Train one run with ``cq2l train``; its update time (evaluations excluded)."""
     common, own = train_flags(run)
-    _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair), "--out", str(out)])
+    summary = _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair),
+                          "--out", str(out)])
+    return float(summary.get("train_seconds", float("nan")))
 
 
 def _cq2l_candidates(out: Path) -> list[dict[str, Any]]:
@@ -431,7 +434,7 @@ def _cq2l_candidates(out: Path) -> list[dict[str, Any]]:
              "fqe": float(c["score"]), "validation_return": curve[int(c["updates"])]} for c in selection["candidates"]]
 
 
-def _train_d3rlpy(run: RunSpec, out: Path) -> list[dict[str, Any]]:
+def _train_d3rlpy(run: RunSpec, out: Path) -> tuple[list[dict[str, Any]], float]:
     from cq2l_ros.envs import env_spec
     from cq2l_ros.peers import d3rlpy_cql
     from cq2l_ros.training import CurvePoint, write_curve_csv
@@ -440,14 +443,17 @@ def _train_d3rlpy(run: RunSpec, out: Path) -> list[dict[str, Any]]:
     train, _ = _split_data(run.bag, run.env_id)
     curve: list[CurvePoint] = []
     started = time.perf_counter()
+    evaluating = [0.0]
 
     def on_epoch(updates: int, q_values: Callable) -> None:
         import numpy as np
 
+        t0 = time.perf_counter()
         returns = evaluate_batched(q_values, run.env_id, protocol.VALIDATION, run.seed, run.eval_episodes)
         nan = float("nan")
         curve.append(CurvePoint(updates, float(np.mean(returns)), float(np.std(returns)), nan, nan, nan,
                                 time.perf_counter() - started))
+        evaluating[0] += time.perf_counter() - t0
 
     # The candidates of cq2l train: the last multiples of candidate_every before the end, and the end.
     earlier = [s for s in range(run.candidate_every, run.steps, run.candidate_every)][-(run.candidates - 1):]
@@ -457,7 +463,8 @@ def _train_d3rlpy(run: RunSpec, out: Path) -> list[dict[str, Any]]:
                              on_epoch)
     write_curve_csv(out / "curve.csv", curve)
     by_step = {p.step: p.mean_return for p in curve}
-    return [{"updates": u, "path": str(path), "validation_return": by_step[u]} for u, path in saved]
+    update_seconds = time.perf_counter() - started - evaluating[0]  # saving candidates included
+    return [{"updates": u, "path": str(path), "validation_return": by_step[u]} for u, path in saved], update_seconds
 
 
 def tune_run(run: RunSpec, workdir: Path) -> dict[str, Any]:
@@ -470,16 +477,17 @@ def tune_run(run: RunSpec, workdir: Path) -> dict[str, Any]:
         return json.loads(done.read_text())
     started = time.perf_counter()
     if run.kind == "cq2l":
-        _train_cq2l(run, out)
+        update_seconds = _train_cq2l(run, out)
         candidates = _cq2l_candidates(out)
     else:
-        candidates = _train_d3rlpy(run, out)
-    return score_run(run, workdir, candidates, time.perf_counter() - started)
+        candidates, update_seconds = _train_d3rlpy(run, out)
+    return score_run(run, workdir, candidates, time.perf_counter() - started, update_seconds)
 
 
-def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], train_seconds: float) -> dict[str, Any]:
+def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], train_seconds: float,
+              update_seconds: float = float("nan")) -> dict[str, Any]:
     """Score a trained run's candidates by the held-out TD error (and FQE where the training
-    path did not), write ``run.json`` and return it.
+    path did not), write ``run.json`` (with the run's wall time and its update time) and return it.
     """
     from cq2l_ros.envs import env_spec
     from cq2l_ros.selection import held_out_td, score
@@ -496,7 +504,8 @@ def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], tra
             cand["fqe"] = score(q_values, held_out, "fqe", gamma)
     record = {"part": run.part, "env_id": run.env_id, "dataset": run.dataset, "learner": run.learner,
               "config": config_label(run.config), "seed": run.seed, "steps": run.steps, "folder": run.folder,
-              "candidates": candidates, "wall_seconds": round(train_seconds + time.perf_counter() - started, 2)}
+              "candidates": candidates, "wall_seconds": round(train_seconds + time.perf_counter() - started, 2),
+              "update_seconds": round(update_seconds, 2)}
     write_atomic(workdir / run.folder / "run.json", json.dumps(record, indent=2) + "\n")
     return record
 
@@ -515,7 +524,9 @@ def tune_group(runs: Sequence[RunSpec], workdir: Path) -> list[dict[str, Any]]:
     if failed or len(outcomes) != len(runs):
         raise RuntimeError(f"vectorised group failed: {failed[0] if failed else 'members missing'}")
     share = (time.perf_counter() - started) / len(runs)
-    return [score_run(run, workdir, _cq2l_candidates(workdir / run.folder), share) for run in runs]
+    return [score_run(run, workdir, _cq2l_candidates(workdir / run.folder), share,
+                      float(outcomes[run.folder]["summary"].get("train_seconds", float("nan"))))  # its share
+            for run in runs]
 
 
 def _stack_groups(runs: Sequence[RunSpec], jobs: int) -> tuple[list[list[RunSpec]], list[RunSpec]]:
@@ -1003,10 +1014,10 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
 # ---- estimate ---------------------------------------------------------------------------
 
 
-def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, int, int] = (50, 200, 1000),
+def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, int] = (50, 1000),
              log: Callable[[str], None] = print) -> list[dict]:
     """Measure, per environment and learner, on a small random-policy bag: the cost of an
-    update (short real runs after a warm-up run: the difference of the last two), of a greedy step one episode at a time (the
+    update (a short real run after a warm-up run, its update time alone), of a greedy step one episode at a time (the
     validation curve) and batched (the test phase), and of FQE on a held-out set of the size a
     100,000-step dataset holds out. Extrapolate each part at ``jobs`` runs at a time, with every
     episode at the task's step limit (an upper bound). One row per part.
@@ -1052,7 +1063,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
                 t0 = time.perf_counter()
                 q_values(np.repeat(obs, 2, axis=0)[:100])
                 batched = time.perf_counter() - t0
-            update_s = max(0.0, (seconds[2] - seconds[1]) / (probe_steps[2] - probe_steps[1]))
+            update_s = record["update_seconds"] / probe_steps[-1]
             costs[lp.name] = {"update_s": update_s, "fqe_s": fqe_s, "step_s": single / len(obs) + 2e-5,
                               "batch_step_s": batched / 100 + 2e-5}  # + a gymnasium step
             log(f"  {env.env_id} {lp.name}: {update_s * 1e3:.2f} ms/update, FQE {fqe_s:.1f}s on "
