@@ -17,6 +17,7 @@ from cq2l_ros.data.dataset import ReplayBuffer, Transitions, row_width
 from cq2l_ros.envs import env_spec
 from cq2l_ros.evaluation import make_env
 from cq2l_ros.learners import Learner, LearnerConfig, make_config
+from cq2l_ros.task import preset
 
 
 @dataclass
@@ -197,6 +198,7 @@ def collect(
     metadata = {
         "env_id": env_id,
         "obs_dim": env_spec(env_id).obs_dim,
+        "task": preset(env_id).to_dict(),  # the bag-metadata task: a trainer needs no --env
         "behavior": metadata_policy,
         "collector": f"cq2l_ros {__version__}",
         "package_version": __version__,

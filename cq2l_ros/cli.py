@@ -128,7 +128,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
     except ValueError as err:  # includes CheckpointError
         raise CliError(str(err)) from None
     meta = made.metadata
-    meta.setdefault("task", preset(args.env).to_dict())  # the bag-metadata task: trainers need no --env
     write_bag(out, made.transitions, args.storage, meta, args.rows_per_message, made.times_ns)
     if args.save_agent and made.expert is not None:
         made.expert.save(args.save_agent)
@@ -343,10 +342,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described: str, learner, result, held_out,
-                     changes: list[str], earlier: list) -> tuple[dict[str, Any], str]:
+                     changes: list[str], earlier: list, scored=None) -> tuple[dict[str, Any], str]:
     """What `cq2l train` writes after its updates (curve.csv, the selection files with
     --select) and its summary and line: ``(summary, text)``. Shared by cmd_train and the
-    vectorised sweep, whose members end as `cq2l train` runs.
+    vectorised sweep, whose members end as `cq2l train` runs (``scored``: the candidates'
+    ``Selection``, computed with the other members').
     """
     from cq2l_ros.training import write_curve_csv
 
@@ -354,7 +354,7 @@ def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described
     write_curve_csv(out / "curve.csv", result.curve)
     by_updates = {int(c.metadata["updates"]): c for c in earlier + result.candidates}  # this run's win a tie
     candidates = [by_updates[u] for u in sorted(by_updates)][-args.candidates:]
-    selection = _select(args, out, candidates, held_out, learner) if held_out is not None else None
+    selection = _select(args, out, candidates, held_out, learner, scored) if held_out is not None else None
     playable = learner.task.gym_env_id is not None  # a robot task has no environment to evaluate in
     summary = {
         "learner": args.learner, "env_id": env_id, "seed": learner.config.seed, "updates": learner.updates,
@@ -413,14 +413,17 @@ def _saved_candidates(out: Path, upto: int) -> list:
     return sorted(found, key=lambda c: int(c.metadata["updates"]))
 
 
-def _select(args: argparse.Namespace, out: Path, candidates: list, held_out, learner) -> dict[str, Any]:
-    """Score the candidates offline, write them, the selected policy and the scores; the report."""
+def _select(args: argparse.Namespace, out: Path, candidates: list, held_out, learner, scored=None) -> dict[str, Any]:
+    """Score the candidates offline (unless ``scored`` holds their scores), write them, the
+    selected policy and the scores; the report.
+    """
     from cq2l_ros.checkpoint import GreedyPolicy
     from cq2l_ros.evaluation import evaluate_policy
     from cq2l_ros.fileio import write_atomic
     from cq2l_ros.selection import select_checkpoint
 
-    chosen = select_checkpoint(candidates, held_out, args.select, learner.config.gamma)
+    chosen = (scored if scored is not None and len(scored.scores) == len(candidates)
+              else select_checkpoint(candidates, held_out, args.select, learner.config.gamma))
     folder = out / CANDIDATES_DIR
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.glob("checkpoint_*.json"):  # only the kept candidates stay
