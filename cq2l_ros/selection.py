@@ -119,6 +119,102 @@ def fitted_q_evaluation(
     return FQEResult(value, loss * scale**2)
 
 
+def fitted_q_evaluations(
+    policies: Sequence[Callable[[np.ndarray], np.ndarray]],
+    data: Transitions,
+    gammas: Sequence[float],
+    config: FQEConfig | None = None,
+    n_actions: int | None = None,
+) -> list[FQEResult]:
+    """``fitted_q_evaluation`` of every policy (policy ``i`` with discount ``gammas[i]``) in
+    one computation: the networks carry a leading axis, one per policy, each step's products
+    in one batched ``matmul`` and one Adam step over all. Every network starts from the same
+    ``MLPQ(seed=config.seed)`` and trains on the batches of one ``default_rng(config.seed)``,
+    exactly as each does alone (the same seed, so the same draws); the results agree with
+    ``fitted_q_evaluation`` to rounding (``test_selection``).
+    """
+    config = config or FQEConfig()
+    if len(data) == 0:
+        raise ValueError("fitted Q evaluation needs transitions")
+    if len(policies) != len(gammas):
+        raise ValueError(f"{len(policies)} policies but {len(gammas)} discounts")
+    if not policies:
+        return []
+    if n_actions is None:
+        counts = {int(max(data.actions.max(), np.max(p(data.obs[:1]))) + 1) for p in policies}
+        if len(counts) != 1:
+            raise ValueError("stacked fitted Q evaluation needs one number of actions for every policy")
+        (n_actions,) = counts
+    size = len(policies)
+    mean, std = data.obs.mean(axis=0), data.obs.std(axis=0)
+    std = np.where(std > 1e-8, std, 1.0)
+    obs, next_obs = (data.obs - mean) / std, (data.next_obs - mean) / std
+    # Per policy, as fitted_q_evaluation computes them (Python floats, then broadcast).
+    reward_max = max(float(np.max(np.abs(data.rewards))), 1e-8)
+    scales = np.array([reward_max / max(1.0 - g, 1e-3) for g in gammas])
+    rewards = data.rewards[None] / scales[:, None]
+    low = np.array([min(0.0, r.min()) / max(1.0 - g, 1e-3) for r, g in zip(rewards, gammas)])[:, None]
+    high = np.array([max(0.0, r.max()) / max(1.0 - g, 1e-3) for r, g in zip(rewards, gammas)])[:, None]
+    continues = np.array([g * (1.0 - data.terminated) for g in gammas])
+    next_actions = np.array([np.asarray(p(data.next_obs), dtype=np.int64) for p in policies])
+    init = MLPQ(data.obs_dim, n_actions, config.hidden, seed=config.seed)
+    layers = init.n_linear
+    net = {k: np.repeat(v[None], size, axis=0) for k, v in init.params.items()}
+    target = {k: v.copy() for k, v in net.items()}
+    moments = {k: np.zeros_like(v) for k, v in net.items()}, {k: np.zeros_like(v) for k, v in net.items()}
+    optimizer = Adam(init, {"weights": config.learning_rate})  # its betas, eps and rate, shared by all
+    (b1, b2), eps, rate = optimizer.betas, optimizer.eps, optimizer.rates["W0"]
+    rng = np.random.default_rng(config.seed)
+    batch = min(config.batch_size, len(data))
+    every, rows, networks = np.arange(len(data)), np.arange(batch), np.arange(size)[:, None]
+
+    def forward(params: dict[str, np.ndarray], x: np.ndarray, keep: bool = False):
+        inputs = []
+        for i in range(layers):
+            inputs.append(x)
+            x = np.matmul(x, params[f"W{i}"]) + params[f"b{i}"][:, None, :]
+            if i < layers - 1:
+                x = np.maximum(x, 0.0)
+        return x, inputs
+
+    loss = np.full(size, np.nan)
+    t = 0
+    for _ in range(config.iterations):
+        q_next = forward(target, next_obs)[0]
+        targets = rewards + continues * np.clip(q_next[networks, every[None], next_actions], low, high)
+        losses = []
+        for _ in range(config.steps_per_iteration):
+            index = rng.integers(0, len(data), size=batch)
+            q, inputs = forward(net, obs[index], keep=True)
+            taken = data.actions[index]
+            error = q[:, rows, taken] - targets[:, index]
+            delta = np.zeros_like(q)
+            delta[:, rows, taken] = error / batch
+            t += 1
+            c1, c2 = 1.0 - b1**t, 1.0 - b2**t
+            for i in range(layers - 1, -1, -1):
+                x = inputs[i]
+                grads = {f"W{i}": np.matmul(np.swapaxes(x, -1, -2), delta), f"b{i}": delta.sum(axis=1)}
+                if i > 0:
+                    delta = np.matmul(delta, np.swapaxes(net[f"W{i}"], -1, -2)) * (x > 0)
+                for name, g in grads.items():  # optim.Adam.step, elementwise
+                    m, v = moments[0][name], moments[1][name]
+                    m *= b1
+                    m += (1.0 - b1) * g
+                    v *= b2
+                    v += (1.0 - b2) * g * g
+                    net[name] -= 1.0 * rate * (m / c1) / (np.sqrt(v / c2) + eps)
+            losses.append(np.mean(error**2, axis=1))
+        target = {k: v.copy() for k, v in net.items()}
+        loss = np.mean(losses, axis=0) if losses else loss
+    starts = _episode_starts(data)
+    start_q = forward(net, (starts - mean) / std)[0]
+    start_actions = np.array([np.asarray(p(starts), dtype=np.int64) for p in policies])
+    picked = np.clip(start_q[networks, np.arange(len(starts))[None], start_actions], low, high)
+    return [FQEResult(float(np.mean(picked[i])) * float(scales[i]), float(loss[i]) * float(scales[i]) ** 2)
+            for i in range(size)]
+
+
 def held_out_td(q_values: QValues, data: Transitions, gamma: float, huber_delta: float = 1.0) -> dict[str, float]:
     """Mean Huber TD error and conservative gap of ``q_values`` on ``data`` (targets from the
     same Q-values, greedy at the next state; no bootstrap on termination).
@@ -134,6 +230,11 @@ def held_out_td(q_values: QValues, data: Transitions, gamma: float, huber_delta:
     }
 
 
+def greedy(q_values: QValues) -> Callable[[np.ndarray], np.ndarray]:
+    """The greedy policy of ``q_values``: observations ``(B, D)`` -> actions ``(B,)``."""
+    return lambda obs: np.argmax(q_values(obs), axis=1)
+
+
 def score(
     q_values: QValues,
     data: Transitions,
@@ -145,11 +246,8 @@ def score(
     if criterion == "td":
         return -held_out_td(q_values, data, gamma)["td_loss"]
     if criterion == "fqe":
-        def policy(obs: np.ndarray) -> np.ndarray:
-            return np.argmax(q_values(obs), axis=1)
-
         n_actions = int(np.shape(q_values(data.obs[:1]))[1])
-        return fitted_q_evaluation(policy, data, gamma, fqe, n_actions).value
+        return fitted_q_evaluation(greedy(q_values), data, gamma, fqe, n_actions).value
     raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
 
 
@@ -188,6 +286,39 @@ def select_checkpoint(
     scores = [score(checkpoint_q_values(c), held_out, criterion, gamma, fqe) for c in candidates]
     best = max(range(len(scores)), key=lambda i: (scores[i], i))
     return Selection(criterion, best, scores)
+
+
+def select_checkpoints(
+    groups: Sequence[Sequence[Checkpoint]],
+    held_out: Transitions,
+    criterion: str,
+    gammas: Sequence[float],
+    fqe: FQEConfig | None = None,
+) -> list[Selection]:
+    """``select_checkpoint`` of several runs' candidates (run ``i``'s ``groups[i]``, with
+    discount ``gammas[i]``) on one held-out set; with ``fqe`` every candidate of every run in
+    one stacked ``fitted_q_evaluations``, scores equal to the candidate's own to rounding.
+    """
+    if len(groups) != len(gammas):
+        raise ValueError(f"{len(groups)} runs but {len(gammas)} discounts")
+    if any(not g for g in groups):
+        raise ValueError("no candidate checkpoints")
+    if criterion != "fqe":
+        return [select_checkpoint(g, held_out, criterion, gamma, fqe) for g, gamma in zip(groups, gammas)]
+    q_values = [checkpoint_q_values(c) for g in groups for c in g]
+    policies = [greedy(q) for q in q_values]
+    counts = {int(np.shape(q(held_out.obs[:1]))[1]) for q in q_values}
+    if len(counts) != 1:  # mixed action spaces: each run alone
+        return [select_checkpoint(g, held_out, criterion, gamma, fqe) for g, gamma in zip(groups, gammas)]
+    flat_gammas = [gamma for g, gamma in zip(groups, gammas) for _ in g]
+    values = [r.value for r in fitted_q_evaluations(policies, held_out, flat_gammas, fqe, counts.pop())]
+    selections, start = [], 0
+    for g in groups:
+        scores = values[start:start + len(g)]
+        start += len(g)
+        best = max(range(len(scores)), key=lambda i: (scores[i], i))
+        selections.append(Selection(criterion, best, scores))
+    return selections
 
 
 def gate_allows(candidate_score: float, served_score: float | None, tolerance: float = 0.0) -> bool:

@@ -239,6 +239,7 @@ def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str
     """
     from cq2l_ros.cli import CliError, _hold_out, finish_train_run, load_dataset, train_config
     from cq2l_ros.learners import PRESETS, Learner
+    from cq2l_ros.selection import select_checkpoints
     from cq2l_ros.stacked import train_stacked
 
     outcomes: dict[str, dict[str, Any]] = {}
@@ -272,8 +273,13 @@ def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str
     results = train_stacked(learners, data, first.steps, first.eval_every, first.eval_episodes,
                             [Path(args.out) / "checkpoint.json" for _, args in ready], first.checkpoint_every, metas,
                             first.checkpoint_every, first.candidates)
-    for (member, args), learner, result in zip(ready, learners, results):
-        summary, _ = finish_train_run(args, Path(args.out), env_id, described, learner, result, held_out, [], [])
+    scored = [None] * len(ready)
+    if held_out is not None:  # every member's candidates scored in one stacked computation
+        scored = select_checkpoints([r.candidates[-args.candidates:] for (_, args), r in zip(ready, results)],
+                                    held_out, first.select, [learner.config.gamma for learner in learners])
+    for (member, args), learner, result, chosen in zip(ready, learners, results, scored):
+        summary, _ = finish_train_run(args, Path(args.out), env_id, described, learner, result, held_out, [], [],
+                                      chosen)
         summary["vectorised_group"] = len(ready)
         outcomes[member.name] = {"status": "ok", "summary": summary}
     return {"members": outcomes}

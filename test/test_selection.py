@@ -232,3 +232,38 @@ def test_cli_train_select_writes_the_selected_policy_and_keeps_candidates_across
                  "--quiet"]) == 0
     plain = json.loads(capsys.readouterr().out)
     assert "selected" not in plain and "held out" not in plain["dataset"]
+
+
+def test_stacked_fqe_equals_each_policy_alone():
+    from cq2l_ros.selection import fitted_q_evaluations
+
+    data = chain_mdp(60)
+    config = FQEConfig(iterations=40, steps_per_iteration=5, batch_size=64, learning_rate=3e-3, seed=4)
+    policies = [always(RIGHT), back_at_two, always(BACK), always(RIGHT)]
+    gammas = [GAMMA, GAMMA, 0.5, 0.99]  # per-policy discounts (and so scales and clipping)
+    stacked = fitted_q_evaluations(policies, data, gammas, config)
+    for policy, gamma, result in zip(policies, gammas, stacked):
+        alone = fitted_q_evaluation(policy, data, gamma, config)
+        assert result.value == pytest.approx(alone.value, rel=0, abs=1e-10)
+        assert result.td_loss == pytest.approx(alone.td_loss, rel=1e-10, abs=1e-12)
+    assert len({round(r.value, 6) for r in stacked}) == 4
+    assert fitted_q_evaluations([], data, []) == []
+
+
+def test_select_checkpoints_scores_every_run_as_select_checkpoint_does():
+    from cq2l_ros.learners import Learner, make_config
+    from cq2l_ros.selection import select_checkpoints
+
+    data = chain_mdp(10)
+    cartpole_like = Transitions(data.obs[:, :4], data.actions, data.rewards, data.next_obs[:, :4],
+                                data.terminated, data.truncated)
+    fqe = FQEConfig(iterations=10)
+    runs = [[Learner(make_config("cq2l", n_layers=1, seed=s + k)).checkpoint() for k in range(2)] for s in (0, 5)]
+    gammas = [0.99, 0.9]
+    together = select_checkpoints(runs, cartpole_like, "fqe", gammas, fqe)
+    for run, gamma, chosen in zip(runs, gammas, together):
+        alone = select_checkpoint(run, cartpole_like, "fqe", gamma, fqe)
+        assert chosen.index == alone.index
+        np.testing.assert_allclose(chosen.scores, alone.scores, rtol=0, atol=1e-10)
+    assert [s.scores for s in select_checkpoints(runs, cartpole_like, "td", gammas)] == [
+        select_checkpoint(run, cartpole_like, "td", gamma).scores for run, gamma in zip(runs, gammas)]
