@@ -12,3 +12,126 @@ def test_collection_metadata_names_the_task():
 
     made = collect("MountainCar-v0", 20, "random", seed=0)
     assert made.metadata["task"] == preset("MountainCar-v0").to_dict()
+
+
+# ---- typed topics over real DDS -----------------------------------------------------------------
+
+import pytest  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rosutil import Graph  # noqa: E402
+
+SIM_START_NS = 1000 * 10**9  # a sim time far from the wall clock's
+
+
+@pytest.fixture
+def graph():
+    g = Graph()
+    yield g
+    g.close()
+
+
+def recorder(graph: Graph, **values):
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
+
+    overrides = [Parameter(k, value=v) for k, v in values.items()]
+    return graph.add(BagRecorderNode(context=graph.context, parameter_overrides=overrides))
+
+
+def test_recorder_writes_typed_topics_rosbags_reads_back_stamped_by_the_node_clock(graph, tmp_path):
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, UInt32
+
+    from cq2l_ros.robot.bags import bag_topics, read_messages
+    from cq2l_ros.task import task_for
+
+    robot = graph.node("robot")
+    clock_pub = robot.create_publisher(Clock, "/clock", 10)
+    sim_ns = [SIM_START_NS]
+
+    def tick(step_ns: int = 10**6) -> None:
+        sim_ns[0] += step_ns
+        clock_pub.publish(Clock(clock=rclpy_time(sim_ns[0])))
+
+    joints = robot.create_publisher(JointState, "joint_states", QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    cmd = robot.create_publisher(Float64, "cmd", 10)
+    node = recorder(graph, output=str(tmp_path / "bag"), topics=["joint_states", "cmd:std_msgs/msg/Float64", "episode"],
+                    obs_dim=4, n_actions=2, use_sim_time=True)
+    assert graph.spin_until(lambda: (tick(), node.get_clock().now().nanoseconds > SIM_START_NS)[1])
+    episode = robot.create_publisher(UInt32, "episode", QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    episode.publish(UInt32(data=7))  # most likely before the recorder subscribes: latched, so recorded anyway
+    assert graph.spin_until(lambda: len(node.subscribed) == 3 and joints.get_subscription_count() == 1
+                            and cmd.get_subscription_count() == 1 and node.counts.get("/episode") == 1)
+    # QoS matched to the publishers: best effort for the sensor, latched for the episode.
+    assert node.subscribed["/joint_states"].reliability == ReliabilityPolicy.BEST_EFFORT
+    assert node.subscribed["/cmd"].reliability == ReliabilityPolicy.RELIABLE
+    assert node.subscribed["/episode"].durability == DurabilityPolicy.TRANSIENT_LOCAL
+    for i in range(5):
+        joints.publish(JointState(name=["cart", "pole"], position=[0.1 * i, 0.0], velocity=[0.0, 0.0]))
+        # Best effort may drop a sample; each is waited for, so the counts below are exact.
+        assert graph.spin_until(lambda n=i: node.counts.get("/joint_states", 0) > n, 5)
+        if i < 3:
+            cmd.publish(Float64(data=float(i)))
+            assert graph.spin_until(lambda n=i: node.counts.get("/cmd", 0) > n, 5)
+        tick()
+    end_ns = sim_ns[0]
+    node.on_shutdown()
+
+    topics = bag_topics(tmp_path / "bag")
+    assert topics.types == {"/joint_states": "sensor_msgs/msg/JointState", "/cmd": "std_msgs/msg/Float64",
+                            "/episode": "std_msgs/msg/UInt32"}
+    assert topics.counts == {"/joint_states": 5, "/cmd": 3, "/episode": 1}
+    assert topics.metadata["task"] == task_for(4, 2).to_dict()
+    messages = list(read_messages(tmp_path / "bag"))
+    stamps = [m.stamp_ns for m in messages]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert SIM_START_NS < stamps[0] and stamps[-1] <= end_ns + 10**6  # sim time, not the wall clock's
+    assert [m.msg.data for m in messages if m.topic == "/cmd"] == [0.0, 1.0, 2.0]
+    assert [m.msg.position[0] for m in messages if m.topic == "/joint_states"] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    assert [m.msg.data for m in messages if m.topic == "/episode"] == [7]
+
+
+def rclpy_time(ns: int):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=ns // 10**9, nanosec=ns % 10**9)
+
+
+@pytest.mark.parametrize("entry, reason", [
+    ("", "empty"),
+    ("cmd:std_msgs/msg/Float64:x", "name or name:pkg/msg/Type"),
+    ("cmd:Float64", "package/msg/Type"),
+    ("cmd:std_msgs/msg/Nope", "not installed"),
+    ("bad name", "topic name"),
+])
+def test_a_malformed_topics_entry_is_a_one_line_error_at_start(graph, tmp_path, entry, reason):
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
+
+    with pytest.raises(ValueError, match=r"^parameter topics: ") as info:
+        BagRecorderNode(context=graph.context, parameter_overrides=[
+            Parameter("output", value=str(tmp_path / "bag")), Parameter("topics", value=["joint_states", entry])])
+    assert reason in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_recorder_command_reports_a_bad_entry_or_task_in_one_line(tmp_path, capsys):
+    from cq2l_ros.nodes.bag_recorder_node import main
+
+    for values, reason in ((["topics:=[cmd, /cmd]"], "twice"), (["n_actions:=3"], "obs_dim")):
+        args = ["bag_recorder_node", "--ros-args", "-p", f"output:={tmp_path / 'bag'}"]
+        for value in values:
+            args += ["-p", value]
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: parameter ") and reason in err and "\n" not in err, err
+    assert not (tmp_path / "bag").exists()
+
+
+def test_a_topic_of_another_type_than_given_stops_the_recorder(graph, tmp_path):
+    from std_msgs.msg import Float64
+
+    publisher = graph.node("robot").create_publisher(Float64, "cmd", 10)
+    node = recorder(graph, output=str(tmp_path / "bag"), topics=["cmd:std_msgs/msg/UInt32"])
+    assert graph.spin_until(lambda: node.done.done(), 5)
+    assert node.exit_code == 2 and not node.subscribed and publisher.get_subscription_count() == 0

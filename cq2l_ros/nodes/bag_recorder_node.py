@@ -1,18 +1,36 @@
-"""bag_recorder_node: records cq2l/transitions to a rosbag2 bag (MCAP or sqlite3).
+"""bag_recorder_node: records cq2l/transitions, or any typed topics, to a rosbag2 bag (MCAP or sqlite3).
 
-Messages are stored as received (CDR bytes), stamped with the node clock (ROS time: sim time
-from ``/clock`` with ``use_sim_time``); each is validated against the transition
-contract first, and an invalid one is counted and not recorded. The publishers' offered QoS
-goes into the bag's metadata. The bag appears under its name only when recording ends
-cleanly (Ctrl-C, SIGTERM, or ``max_messages`` reached), so a half-written bag never looks
-complete.
+Two modes, by the parameter ``topics``:
+
+- empty (the default): ``cq2l/transitions``. Each message is validated against the transition
+  contract first; an invalid one is counted and not recorded.
+- a list of ``name`` or ``name:pkg/msg/Type`` (e.g. ``[joint_states, cmd, episode]``): those
+  topics as they are, what ``ros2 bag record`` writes, so a robot's own log needs no
+  ``ros2 bag``. A topic is subscribed once a publisher of it is in the graph (polled with
+  ``get_topic_names_and_types``); its type comes from the graph when not given (a given type
+  must match it). The subscription's QoS follows rosbag2's rule: reliable only if every
+  publisher then present offers reliable, else best effort (robot drivers often publish
+  ``joint_states`` best effort, which a reliable reader would not match); transient local if
+  every one offers it (a latched topic's last message is recorded too), else volatile; keep
+  last 1000. A publisher that comes later with a weaker QoS is not matched: start the robot first.
+
+Messages are stored as received (CDR bytes, from ``raw=True`` subscriptions), stamped with the
+node clock on arrival (ROS time: sim time from ``/clock`` with ``use_sim_time``; before the first
+``/clock`` message that time is zero), made strictly increasing. The publishers' offered QoS
+goes into the bag's metadata, and so does the task (``task_file``, or ``obs_dim`` and
+``n_actions``) under "task", the key ``cq2l collect`` writes, so ``cq2l train`` needs no task
+flags for the bag. The bag appears under its name only when
+recording ends cleanly (Ctrl-C, SIGTERM, or ``max_messages`` reached), so a half-written bag
+never looks complete.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray
 
@@ -28,6 +46,8 @@ from cq2l_ros.nodes.common import (
     diagnostic_array,
     run,
 )
+from cq2l_ros.nodes.robot_io import message_type
+from cq2l_ros.robot.bags import TypedBagWriter
 
 
 def rosbags_qos(profile):
@@ -45,16 +65,59 @@ def rosbags_qos(profile):
                QosLiveliness.AUTOMATIC, t(profile.liveliness_lease_duration), False)
 
 
+#: How often the graph is looked at for the topics still without a publisher (seconds).
+GRAPH_POLL_PERIOD = 0.05
+#: History of each typed subscription: slack for a burst while the writer is busy.
+RECORD_DEPTH = 1000
+
+
+def recording_qos(offered: list[QoSProfile]) -> QoSProfile:
+    """The QoS to record a topic with, from its publishers' offered QoS (rosbag2's rule, see the module docstring)."""
+    reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def parse_topic_entry(entry: str) -> tuple[str, str | None]:
+    """``name`` or ``name:pkg/msg/Type`` -> (name, ``pkg/msg/Type`` or None); ``ValueError`` (one line)."""
+    from cq2l_ros.robot.mapping import jazzy_typestore
+
+    name, sep, type_name = entry.strip().partition(":")
+    if not name:
+        raise ValueError(f"entry {entry!r}: empty topic name")
+    if not sep:
+        return name, None
+    if ":" in type_name:
+        raise ValueError(f"entry {entry!r}: expected name or name:pkg/msg/Type")
+    message_type(type_name)  # installed?
+    parts = type_name.split("/")
+    full = f"{parts[0]}/msg/{parts[-1]}"
+    if full not in jazzy_typestore().fielddefs:
+        raise ValueError(f"entry {entry!r}: {full} is not in the ROS 2 Jazzy message set the bag writer knows")
+    return name, full
+
+
 class BagRecorderNode(Node):
-    """Writes every valid transitions message to one bag."""
+    """Writes every valid transitions message, or every message of the ``topics``, to one bag."""
 
     PARAMETERS = (
         Param("output", "", "bag folder to create (required; must not exist)", attribute="output"),
         Param("storage", "mcap", "storage plugin", choices=STORAGES, attribute="storage"),
+        Param("topics", [], "topics to record as they are, each 'name' or 'name:pkg/msg/Type' (type from the graph "
+              "when omitted), e.g. [joint_states, cmd, episode]; empty: cq2l/transitions, validated",
+              attribute="topic_entries"),
         Param("max_messages", 0, "stop after this many messages (0: until shut down); a value already "
               "reached stops at the next message", minimum=0, live=True, attribute="max_messages"),
-        Param("obs_dim", 0, "observation length to enforce (0: from the first message)", minimum=0,
-              attribute="obs_dim"),
+        Param("obs_dim", 0, "observation length: enforced on transitions (0: from the first message); with "
+              "n_actions, the task written into the bag metadata", minimum=0, attribute="obs_dim"),
+        Param("n_actions", 0, "number of actions of the task written into the bag metadata (with obs_dim; "
+              "0: none)", minimum=0, attribute="n_actions"),
+        Param("task_file", "", "task YAML written into the bag metadata (instead of obs_dim and n_actions)",
+              attribute="task_file"),
         Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
               attribute="warn_period"),
     )
@@ -64,21 +127,63 @@ class BagRecorderNode(Node):
         declare_parameters(self, self.PARAMETERS)
         if not self.output:
             raise ValueError("parameter output: a bag folder is required")
-        self.writer: BagWriter | None = None
-        self.closed: BagWriter | None = None
+        self.task = self._task()
+        if self.task is not None and self.obs_dim and self.task.obs_dim != self.obs_dim:
+            raise ValueError(f"parameter obs_dim: {self.obs_dim}, the task file's task has {self.task.obs_dim}")
+        if self.task is not None and not self.topic_entries:
+            self.obs_dim = self.task.obs_dim
+        self.writer: BagWriter | TypedBagWriter | None = None
+        self.closed: BagWriter | TypedBagWriter | None = None
         self.rejected = 0
         self.done = Future()
         self.exit_code = 0
-        self.create_subscription(Float32MultiArray, TRANSITIONS_TOPIC, self.on_message, TRANSITIONS_QOS, raw=True)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self.create_timer(1.0, self.publish_diagnostics)
+        if self.topic_entries:
+            self._start_typed()
+            return
+        self.create_subscription(Float32MultiArray, TRANSITIONS_TOPIC, self.on_message, TRANSITIONS_QOS, raw=True)
         self.get_logger().info(f"recording {TRANSITIONS_TOPIC} to {self.output} ({self.storage})")
+
+    def _task(self) -> Any:
+        """The task of ``task_file`` or of ``obs_dim`` and ``n_actions``; None when neither is given."""
+        from cq2l_ros.task import TaskError, TaskSpec, task_for
+
+        try:
+            if self.task_file:
+                if self.n_actions:
+                    raise ValueError("parameter n_actions: give task_file or obs_dim and n_actions, not both")
+                return TaskSpec.from_yaml(self.task_file)
+            if self.n_actions:
+                if not self.obs_dim:
+                    raise ValueError("parameter n_actions: needs obs_dim too (or a task_file)")
+                return task_for(self.obs_dim, self.n_actions)
+        except TaskError as err:
+            raise ValueError(f"parameter {'task_file' if self.task_file else 'n_actions'}: {err}") from None
+        return None
+
+    def _metadata(self) -> dict[str, Any]:
+        meta: dict[str, Any] = {"recorded_by": self.get_name()}
+        if self.obs_dim:
+            meta["obs_dim"] = self.obs_dim
+        if self.task is not None:
+            meta.update(obs_dim=self.task.obs_dim, n_actions=self.task.n_actions, task=self.task.to_dict())
+        return meta
+
+    def _fail(self, reason: str) -> None:
+        """A fatal input error found while running: one line, exit code 2, stop."""
+        self.get_logger().error(reason)
+        self.exit_code = 2
+        if not self.done.done():
+            self.done.set_result(None)
+
+    # ---- cq2l/transitions ------------------------------------------------------------------
 
     def _open(self) -> BagWriter:
         infos = self.get_publishers_info_by_topic(self.resolve_topic_name(TRANSITIONS_TOPIC))
         qos = rosbags_qos(infos[0].qos_profile) if infos else reliable_qos()
         try:
-            return BagWriter(self.output, self.storage, {"obs_dim": self.obs_dim, "recorded_by": self.get_name()}, qos)
+            return BagWriter(self.output, self.storage, self._metadata(), qos)
         except BagError as err:
             raise ValueError(str(err)) from None
 
@@ -95,19 +200,118 @@ class BagRecorderNode(Node):
             try:
                 self.writer = self._open()
             except ValueError as err:
-                self.get_logger().error(str(err))
-                self.exit_code = 2
-                self.done.set_result(None)
+                self._fail(str(err))
                 return
         # The node clock: ROS time, so sim time (use_sim_time and /clock) is honoured.
         self.writer.write_raw(bytes(raw), rows.shape[0], self.get_clock().now().nanoseconds)
-        if self.max_messages and self.writer.messages >= self.max_messages and not self.done.done():
+        self._check_limit()
+
+    def _check_limit(self) -> None:
+        if self.max_messages and self.writer is not None and self.writer.messages >= self.max_messages \
+                and not self.done.done():
             self.done.set_result(None)
 
+    # ---- typed topics ----------------------------------------------------------------------
+
+    def _start_typed(self) -> None:
+        """Check the ``topics`` entries, then subscribe each as its publishers appear."""
+        self.wanted: dict[str, str | None] = {}  # resolved name -> type given (None: from the graph)
+        for entry in self.topic_entries:
+            try:
+                name, type_name = parse_topic_entry(entry)
+                try:
+                    resolved = self.resolve_topic_name(name)
+                except Exception as err:  # noqa: BLE001 - rcl's RCLError for an invalid name
+                    raise ValueError(f"entry {entry!r}: not a valid topic name "
+                                     f"({str(err).split(', at /')[0].removeprefix('failed to resolve name: ')})") from None
+                if resolved in self.wanted:
+                    raise ValueError(f"entry {entry!r}: {resolved} is listed twice")
+            except ValueError as err:
+                raise ValueError(f"parameter topics: {err}") from None
+            self.wanted[resolved] = type_name
+        #: Topic -> the QoS it is recorded with (subscribed topics only).
+        self.subscribed: dict[str, QoSProfile] = {}
+        self.types: dict[str, str] = {}
+        self.offered: dict[str, Any] = {}  # topic -> the rosbags QoS of its first publisher (bag metadata)
+        self.counts: dict[str, int] = {}
+        self._discover()
+        self.create_timer(GRAPH_POLL_PERIOD, self._discover)
+        self.get_logger().info(f"recording {', '.join(self.wanted)} to {self.output} ({self.storage})")
+
+    def _discover(self) -> None:
+        """Subscribe the wanted topics that now have a publisher; fail on a type mismatch."""
+        pending = [t for t in self.wanted if t not in self.subscribed]
+        if not pending or self.done.done():
+            return
+        graph = dict(self.get_topic_names_and_types())
+        for topic in pending:
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos or topic not in graph:
+                continue
+            types = sorted(set(graph[topic]))
+            given = self.wanted[topic]
+            if given is not None and given not in types:
+                self._fail(f"parameter topics: {topic} has type {', '.join(types)} in the graph, not {given}")
+                return
+            if given is None and len(types) > 1:
+                self._fail(f"parameter topics: {topic} has several types in the graph ({', '.join(types)}); "
+                           f"give one as {topic}:pkg/msg/Type")
+                return
+            type_name = given or types[0]
+            try:
+                parse_topic_entry(f"{topic}:{type_name}")
+            except ValueError as err:
+                self._fail(f"parameter topics: {err}")
+                return
+            qos = recording_qos([i.qos_profile for i in infos])
+            self.offered[topic] = rosbags_qos(infos[0].qos_profile)
+            self.types[topic] = type_name
+            self.counts[topic] = 0
+            self.create_subscription(message_type(type_name), topic, self._recorder(topic), qos, raw=True)
+            self.subscribed[topic] = qos
+            if self.writer is not None:
+                self.writer.add_topic(topic, type_name, self.offered[topic])
+            self.get_logger().info(f"recording {topic} ({type_name}, {qos.reliability.name.lower()}, "
+                                   f"{qos.durability.name.lower()})")
+        waiting = [t for t in self.wanted if t not in self.subscribed]
+        if waiting:
+            self.get_logger().info(f"waiting for a publisher of {', '.join(waiting)}",
+                                   throttle_duration_sec=self.warn_period)
+
+    def _recorder(self, topic: str):
+        def record(raw: bytes) -> None:
+            if self.done.done():
+                return
+            if self.writer is None:
+                try:
+                    self.writer = self._open_typed()
+                except BagError as err:
+                    self._fail(str(err))
+                    return
+            # The node clock: ROS time, so sim time (use_sim_time and /clock) is honoured.
+            self.writer.write_raw(topic, self.get_clock().now().nanoseconds, bytes(raw))
+            self.counts[topic] += 1
+            self._check_limit()
+
+        return record
+
+    def _open_typed(self) -> TypedBagWriter:
+        writer = TypedBagWriter(self.output, self.storage, {**self._metadata(), "topics": dict(self.types)})
+        for topic, type_name in self.types.items():
+            writer.add_topic(topic, type_name, self.offered[topic])
+        return writer
+
+    # ---- both ------------------------------------------------------------------------------
+
     def publish_diagnostics(self) -> None:
-        """Messages and rows written, messages rejected."""
+        """Messages and rows written, messages rejected (typed: messages per topic, topics waiting)."""
         w = self.writer
-        values = {"messages": w.messages if w else 0, "rows": w.rows if w else 0, "rejected": self.rejected}
+        values: dict[str, Any] = {"messages": w.messages if w else 0}
+        if self.topic_entries:
+            values.update({f"messages {t}": n for t, n in self.counts.items()})
+            values["topics_waiting"] = len(self.wanted) - len(self.subscribed)
+        else:
+            values.update(rows=w.rows if w else 0, rejected=self.rejected)
         self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: recorder", values))
 
     def on_shutdown(self) -> None:
@@ -116,7 +320,11 @@ class BagRecorderNode(Node):
             writer, self.writer = self.writer, None
             path = writer.close()
             self.closed = writer
-            self.get_logger().info(f"wrote {path}: {writer.messages} messages, {writer.rows} transitions")
+            if isinstance(writer, TypedBagWriter):
+                counts = ", ".join(f"{t} {n}" for t, n in self.counts.items())
+                self.get_logger().info(f"wrote {path}: {writer.messages} messages ({counts})")
+            else:
+                self.get_logger().info(f"wrote {path}: {writer.messages} messages, {writer.rows} transitions")
         elif not self.exit_code and self.closed is None:
             self.get_logger().warning("no valid message received; no bag written")
 

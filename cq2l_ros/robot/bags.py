@@ -150,11 +150,19 @@ class TypedBagWriter(StagedBagWriter):
 
     def write(self, topic: str, stamp_ns: int | None, msg: Any) -> int:
         """Serialise ``msg`` onto ``topic`` (added first) at ``stamp_ns`` (None: the clock); returns the stamp used."""
+        return self.write_raw(topic, stamp_ns, self.typestore.serialize_cdr(msg, self._conn(topic).msgtype))
+
+    def write_raw(self, topic: str, stamp_ns: int | None, cdr: bytes) -> int:
+        """An already-serialised (CDR, e.g. from an rclpy ``raw=True`` subscription) message, as ``write``."""
+        conn = self._conn(topic)
+        stamp = self._stamp(stamp_ns)
+        self._writer.write(conn, stamp, cdr)
+        self.messages += 1
+        return stamp
+
+    def _conn(self, topic: str) -> Any:
         name = topic if topic.startswith("/") else f"/{topic}"
         conn = self._conns.get(name)
         if conn is None:
             raise BagError(f"{self.path}: topic {name} was not added")
-        stamp = self._stamp(stamp_ns)
-        self._writer.write(conn, stamp, self.typestore.serialize_cdr(msg, conn.msgtype))
-        self.messages += 1
-        return stamp
+        return conn
