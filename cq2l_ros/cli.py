@@ -153,31 +153,70 @@ def _parse_range(text: str, what: str) -> tuple[int, int]:
     return start, stop
 
 
+def read_robot_logs(args: argparse.Namespace, task: Any):
+    """The transitions of robot bags (``args.bags``) through the mapping ``args.mapping``, and
+    their task: ``task`` (from the flags), else the first bag's metadata task (bag_recorder_node
+    writes it), else the one derived from the mapping's obs_dim and n_actions. Each bag's counts
+    go to stderr.
+    """
+    from cq2l_ros.data.bags import BagError
+    from cq2l_ros.data.dataset import Transitions
+    from cq2l_ros.robot.bags import bag_topics
+    from cq2l_ros.robot.mapping import MappingError, RobotMapping
+    from cq2l_ros.robot.transitions import read_robot_bag
+    from cq2l_ros.task import TaskError, resolve_task
+
+    parts = []
+    try:
+        mapping = RobotMapping.from_yaml(args.mapping)
+        if task is None:
+            bag_task = bag_topics(args.bags[0]).metadata.get("task")
+            task = resolve_task(bag_task or None, None, mapping.obs_dim, mapping.n_actions, source=str(args.bags[0]))
+        if (task.obs_dim, task.n_actions) != (mapping.obs_dim, mapping.n_actions):
+            raise CliError(f"the task {task.name} ({task.obs_dim} inputs and {task.n_actions} actions) does not fit "
+                           f"the mapping {args.mapping} (it gives {mapping.obs_dim} and {mapping.n_actions})")
+        for bag in args.bags:
+            transitions, summary = read_robot_bag(bag, mapping)
+            print(f"cq2l: {bag}: {summary.line()}", file=sys.stderr)
+            if not len(transitions):
+                raise CliError(f"{bag}: no transitions through {args.mapping}")
+            parts.append(transitions)
+    except (BagError, MappingError, TaskError) as err:
+        raise CliError(str(err)) from None
+    for part in parts[:-1]:  # one log's end is no step into the next log
+        part.truncated[-1] = part.truncated[-1] or not part.terminated[-1]
+    return Transitions.concatenate(parts), task
+
+
 def load_dataset(args: argparse.Namespace):
-    """Bags or Minari datasets -> (transitions, task name, description) honouring the subset
-    options; the task itself (flags first, else the first bag's metadata) is left in
-    ``args.resolved_task`` for ``train_config``.
+    """Bags or Minari datasets (or, with ``--mapping``, robot bags: ``read_robot_logs``) ->
+    (transitions, task name, description) honouring the subset options; the task itself (flags
+    first, else the first bag's metadata) is left in ``args.resolved_task`` for ``train_config``.
     """
     from cq2l_ros.data.bags import BagError
     from cq2l_ros.data.minari_io import read_datasets
 
     task = task_from_args(args)
-    try:
-        contents = read_datasets(args.bags, task.obs_dim if task else None, task.n_actions if task else None)
-    except BagError as err:
-        raise CliError(str(err)) from None
-    if task is None:
-        task = task_from_args(args, contents.metadata, str(args.bags[0]))
-        if contents.transitions.obs_dim != task.obs_dim:
-            raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the task "
-                           f"{task.name} ({task.obs_dim} inputs)")
-        actions = contents.transitions.actions
-        if len(actions) and int(actions.max()) >= task.n_actions:
-            raise CliError(f"{args.bags[0]}: action {int(actions.max())} is out of range for the task {task.name} "
-                           f"({task.n_actions} actions)")
+    if getattr(args, "mapping", None):
+        data, task = read_robot_logs(args, task)
+        described = f"{len(data)} transitions from {len(args.bags)} robot bag(s) through {args.mapping}"
+    else:
+        try:
+            contents = read_datasets(args.bags, task.obs_dim if task else None, task.n_actions if task else None)
+        except BagError as err:
+            raise CliError(str(err)) from None
+        if task is None:
+            task = task_from_args(args, contents.metadata, str(args.bags[0]))
+            if contents.transitions.obs_dim != task.obs_dim:
+                raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the task "
+                               f"{task.name} ({task.obs_dim} inputs)")
+            actions = contents.transitions.actions
+            if len(actions) and int(actions.max()) >= task.n_actions:
+                raise CliError(f"{args.bags[0]}: action {int(actions.max())} is out of range for the task "
+                               f"{task.name} ({task.n_actions} actions)")
+        data = contents.transitions
+        described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
     args.resolved_task = task
-    data = contents.transitions
-    described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
     try:
         if args.episodes is not None:
             data = data.select_episodes(range(args.episodes))
@@ -202,6 +241,10 @@ def _add_dataset_args(parser: argparse.ArgumentParser) -> None:
                         "(minari:ID or a dataset folder)")
     _env_arg(parser, None)
     _task_args(parser)
+    parser.add_argument("--mapping", metavar="FILE", help="robot mapping YAML (see cq2l_ros/robot/mapping.py): the "
+                        "bags are a robot's logged topics (ros2 bag record, or bag_recorder_node with topics), made "
+                        "into transitions through it; task: the flags, else the bag metadata's, else derived from "
+                        "the mapping's obs_dim and actions")
     parser.add_argument("--episodes", type=int, help="train on the first K episodes only")
     parser.add_argument("--episode-range", help="train on episodes START:STOP only")
     parser.add_argument("--window", help="train on transitions START:STOP only")
@@ -502,7 +545,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     common = ["--steps", str(args.steps), "--eval-every", str(args.eval_every), "--eval-episodes",
               str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every), "--select", args.select]
     for flag, value in (("--env", args.env), ("--task", args.task), ("--obs-dim", args.obs_dim),
-                        ("--n-actions", args.n_actions), ("--episodes", args.episodes),
+                        ("--n-actions", args.n_actions), ("--mapping", args.mapping), ("--episodes", args.episodes),
                         ("--episode-range", args.episode_range), ("--window", args.window)):
         if value is not None:
             common += [flag, str(value)]

@@ -4,7 +4,40 @@ the task in the bag metadata (the recorder's and ``cq2l collect``'s, one schema)
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from cq2l_ros.task import preset
+
+
+def test_train_reads_a_robot_bag_through_the_mapping(tmp_path, capsys):
+    import json
+
+    import yaml
+    from test_robot_bags import MAPPING, write_robot_bag
+
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.cli import main
+    from cq2l_ros.robot.transitions import read_robot_bag
+    from cq2l_ros.task import task_for
+
+    bag = write_robot_bag(tmp_path / "robot")  # a foreign bag: no task in its metadata
+    mapping = tmp_path / "mapping.yaml"
+    mapping.write_text(yaml.safe_dump(MAPPING))
+    transitions, counts = read_robot_bag(bag, mapping)
+    run = ["train", str(bag), "--mapping", str(mapping), "--steps", "3", "--eval-every", "0", "--select", "none",
+           "--quiet", "--json", "--out"]
+    assert main([*run, str(tmp_path / "run")]) == 0
+    out, err = capsys.readouterr()
+    assert f"{bag}: {counts.line()}" in err  # the mapping's counts, printed
+    summary = json.loads(out)
+    assert summary["env_id"] == "task" and f"{len(transitions)} transitions" in summary["dataset"]
+    trained = Checkpoint.load(tmp_path / "run" / "checkpoint.json")
+    assert replace(trained.task, input_scale=None) == task_for(4, 2)  # derived from the mapping
+    assert trained.task.input_scale is not None  # a robot task: scaled from the data
+    # The task flags come first; one that does not fit the mapping is a one-line error.
+    assert main([*run, str(tmp_path / "five"), "--obs-dim", "5", "--n-actions", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "5 inputs and 2 actions" in err and "4 and 2" in err and "\n" not in err, err
 
 
 def test_collection_metadata_names_the_task():
