@@ -159,22 +159,33 @@ def fitted_q_evaluations(
     next_actions = np.array([np.asarray(p(data.next_obs), dtype=np.int64) for p in policies])
     init = MLPQ(data.obs_dim, n_actions, config.hidden, seed=config.seed)
     layers = init.n_linear
-    net = {k: np.repeat(v[None], size, axis=0) for k, v in init.params.items()}
-    target = {k: v.copy() for k, v in net.items()}
-    moments = {k: np.zeros_like(v) for k, v in net.items()}, {k: np.zeros_like(v) for k, v in net.items()}
+    # Every network's parameters in one row of ``flat`` (C, P), each parameter a view, so the
+    # Adam step is a few operations over all of them; gradients likewise in ``grad``.
+    sizes = [v.size for v in init.params.values()]
+    offsets = np.cumsum([0] + sizes)
+    flat = np.repeat(np.concatenate([v.ravel() for v in init.params.values()])[None], size, axis=0)
+    grad, target_flat = np.empty_like(flat), flat.copy()
+
+    def views(buffer: np.ndarray) -> dict[str, np.ndarray]:
+        return {k: buffer[:, a:b].reshape((size,) + v.shape)
+                for (k, v), a, b in zip(init.params.items(), offsets[:-1], offsets[1:])}
+
+    net, target, grads = views(flat), views(target_flat), views(grad)
+    m_flat, v_flat, work, work2 = (np.zeros_like(flat) for _ in range(4))
     optimizer = Adam(init, {"weights": config.learning_rate})  # its betas, eps and rate, shared by all
     (b1, b2), eps, rate = optimizer.betas, optimizer.eps, optimizer.rates["W0"]
     rng = np.random.default_rng(config.seed)
     batch = min(config.batch_size, len(data))
     every, rows, networks = np.arange(len(data)), np.arange(batch), np.arange(size)[:, None]
 
-    def forward(params: dict[str, np.ndarray], x: np.ndarray, keep: bool = False):
+    def forward(params: dict[str, np.ndarray], x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         inputs = []
-        for i in range(layers):
+        for i in range(layers):  # MLPQ.forward: x @ W + b, ReLU between
             inputs.append(x)
-            x = np.matmul(x, params[f"W{i}"]) + params[f"b{i}"][:, None, :]
+            x = np.matmul(x, params[f"W{i}"])
+            x += params[f"b{i}"][:, None, :]
             if i < layers - 1:
-                x = np.maximum(x, 0.0)
+                np.maximum(x, 0.0, out=x)
         return x, inputs
 
     loss = np.full(size, np.nan)
@@ -185,27 +196,37 @@ def fitted_q_evaluations(
         losses = []
         for _ in range(config.steps_per_iteration):
             index = rng.integers(0, len(data), size=batch)
-            q, inputs = forward(net, obs[index], keep=True)
+            q, inputs = forward(net, obs[index])
             taken = data.actions[index]
             error = q[:, rows, taken] - targets[:, index]
             delta = np.zeros_like(q)
             delta[:, rows, taken] = error / batch
+            for i in range(layers - 1, -1, -1):  # MLPQ.backward
+                x = inputs[i]
+                np.matmul(np.swapaxes(x, -1, -2), delta, out=grads[f"W{i}"])
+                np.sum(delta, axis=1, out=grads[f"b{i}"])
+                if i > 0:
+                    delta = np.matmul(delta, np.swapaxes(net[f"W{i}"], -1, -2))
+                    delta *= x > 0
+            # optim.Adam.step, elementwise the same: m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g g,
+            # param -= rate (m / c1) / (sqrt(v / c2) + eps).
             t += 1
             c1, c2 = 1.0 - b1**t, 1.0 - b2**t
-            for i in range(layers - 1, -1, -1):
-                x = inputs[i]
-                grads = {f"W{i}": np.matmul(np.swapaxes(x, -1, -2), delta), f"b{i}": delta.sum(axis=1)}
-                if i > 0:
-                    delta = np.matmul(delta, np.swapaxes(net[f"W{i}"], -1, -2)) * (x > 0)
-                for name, g in grads.items():  # optim.Adam.step, elementwise
-                    m, v = moments[0][name], moments[1][name]
-                    m *= b1
-                    m += (1.0 - b1) * g
-                    v *= b2
-                    v += (1.0 - b2) * g * g
-                    net[name] -= 1.0 * rate * (m / c1) / (np.sqrt(v / c2) + eps)
+            m_flat *= b1
+            m_flat += np.multiply(grad, 1.0 - b1, out=work)
+            v_flat *= b2
+            np.multiply(grad, 1.0 - b2, out=work)
+            work *= grad
+            v_flat += work
+            np.divide(m_flat, c1, out=work)
+            work *= 1.0 * rate
+            np.divide(v_flat, c2, out=work2)
+            np.sqrt(work2, out=work2)
+            work2 += eps
+            work /= work2
+            flat -= work
             losses.append(np.mean(error**2, axis=1))
-        target = {k: v.copy() for k, v in net.items()}
+        target_flat[...] = flat
         loss = np.mean(losses, axis=0) if losses else loss
     starts = _episode_starts(data)
     start_q = forward(net, (starts - mean) / std)[0]

@@ -39,6 +39,9 @@ from cq2l_ros.learners import Learner, LearnerConfig, UpdateStats
 from cq2l_ros.qfunctions import QuantumQ
 from cq2l_ros.training import RunRecord, TrainResult, check_can_train
 
+#: Updates whose batches ``train_stacked`` draws at once (``sample_indices``).
+SAMPLE_BLOCK = 1000
+
 
 def stack_key(config: LearnerConfig) -> tuple | None:
     """What members must share to train in one stacked computation (``None``: not stackable,
@@ -225,6 +228,16 @@ def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, 
     return Transitions.from_rows(rows[index], obs_dim)
 
 
+def sample_indices(learners: Sequence[Learner], n_rows: int, batch_size: int, updates: int) -> np.ndarray:
+    """The row indices of every member's next ``updates`` batches, ``(updates, S x batch_size)``:
+    one draw of ``updates x batch_size`` from each member's Generator, the same numbers (and
+    the same Generator state after) as ``updates`` draws of ``batch_size`` each
+    (``ReplayBuffer.sample``, ``sample_batches``), at a fraction of the calls.
+    """
+    drawn = [m.rng.integers(0, n_rows, size=(updates, batch_size)) for m in learners]
+    return np.concatenate(drawn, axis=1) if drawn else np.empty((updates, 0), dtype=np.int64)
+
+
 def members_actor(members: Sequence[Learner]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """The greedy actions of many members at once, ``(member per row, observations) ->
     actions``: each row the action ``members[p].act`` gives that observation alone. With the
@@ -320,9 +333,17 @@ def train_stacked(
                          keep_candidates) for m, path, meta in zip(stack.members, paths, metas)]
     rows = ReplayBuffer.of(dataset).transitions().to_rows(np.float64)
     batch_size, obs_dim = learners[0].config.batch_size, dataset.obs_dim
+    drawn, used = np.empty((0, 0), dtype=np.int64), 0
     while stack.updates < steps:
         t0 = time.perf_counter()
-        stats = stack.update(sample_batches(stack.members, rows, obs_dim, batch_size))
+        if used == len(drawn):
+            # Draw up to the next checkpoint (which saves every Generator's state) or the end.
+            ahead = steps - stack.updates
+            if checkpoint_every:
+                ahead = min(ahead, checkpoint_every - stack.updates % checkpoint_every)
+            drawn, used = sample_indices(stack.members, rows.shape[0], batch_size, min(ahead, SAMPLE_BLOCK)), 0
+        stats = stack.update(Transitions.from_rows(rows[drawn[used]], obs_dim))
+        used += 1
         share = (time.perf_counter() - t0) / size
         if (eval_every and stack.updates % eval_every == 0) or stack.updates == steps:  # as RunRecord asks
             for record, result in zip(records, stacked_validation(stack.members, eval_episodes)):

@@ -161,3 +161,33 @@ def test_stacked_validation_returns_what_each_member_returns_alone(monkeypatch, 
         for member, result in zip(stack.members, together):
             alone = evaluate_policy(member.act, "CartPole-v0", 3, member.config.seed)
             assert result.returns == alone.returns
+
+
+def test_batches_drawn_ahead_are_the_batches_drawn_one_by_one_and_checkpoints_keep_the_generator(
+        monkeypatch, tmp_path):
+    from cq2l_ros import stacked, training
+    from cq2l_ros.stacked import sample_indices
+
+    monkeypatch.setenv("CQ2L_BACKEND", "numpy")
+    data = make_transitions(100)
+    rows = ReplayBuffer.of(data).transitions().to_rows(np.float64)
+    one, ahead = [Learner(c) for c in configs(MEMBERS[:2])], [Learner(c) for c in configs(MEMBERS[:2])]
+    block = sample_indices(ahead, len(rows), BATCH, 5)
+    for step in range(5):
+        want = sample_batches(one, rows, data.obs_dim, BATCH).to_rows(np.float64)
+        assert np.array_equal(rows[block[step]], want)
+    assert [m.rng.bit_generator.state for m in one] == [m.rng.bit_generator.state for m in ahead]
+
+    saved = []  # (updates, Generator state) at every checkpoint written
+    monkeypatch.setattr(training.RunRecord, "save",
+                        lambda self: saved.append((self.learner.updates, self.learner.rng.bit_generator.state)))
+    monkeypatch.setattr(stacked, "SAMPLE_BLOCK", 2)
+    cfgs = [make_config("cq2l", env_id="CartPole-v0", n_layers=1, batch_size=4, schedule_steps=7, seed=s)
+            for s in (0, 1)]
+    train_stacked([Learner(c) for c in cfgs], data, 7, eval_every=0, eval_episodes=1, checkpoint_every=3)
+    together, saved[:] = list(saved), []
+    for config in cfgs:
+        train_offline(Learner(config), data, 7, 0, 1, None, 3)
+    alone = sorted(saved, key=lambda s: (s[0], str(s[1])))
+    assert [u for u, _ in together] == [3, 3, 6, 6, 7, 7]
+    assert sorted(together, key=lambda s: (s[0], str(s[1]))) == alone
