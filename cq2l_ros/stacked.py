@@ -116,6 +116,11 @@ class StackedLearner:
             self.moments[key] = {
                 k: np.stack([[getattr(m.optimizers[_slots(m)[j]], key)[k] if _slots(m)[j] in m.optimizers else zeros[k]
                               for m in self.members] for j in (0, 1)]) for k in names}
+        # One flat array (2, S, P) per quantity, each parameter a view of it, so that Adam steps
+        # every member's every parameter in a handful of operations.
+        self._flat, self.params = _flattened(self.params)
+        self._m_flat, self.moments["m"] = _flattened(self.moments["m"])
+        self._v_flat, self.moments["v"] = _flattened(self.moments["v"])
         for i, m in enumerate(self.members):
             for j, slot in enumerate(_slots(m)):
                 m.networks[slot].params = {k: self.params[k][j, i] for k in names}
@@ -124,7 +129,8 @@ class StackedLearner:
                     opt.qfunction = m.networks[slot]
                     opt.m = {k: self.moments["m"][k][j, i] for k in names}
                     opt.v = {k: self.moments["v"][k][j, i] for k in names}
-        self._rates = {k: np.array([m.optimizers[_slots(m)[0]].rates[k] for m in self.members]) for k in names}
+        self._rates = np.array([np.concatenate([np.full(self.params[k][0, 0].size, m.optimizers[_slots(m)[0]].rates[k])
+                                                for k in names]) for m in self.members])  # (S, P)
         self._all = np.arange(size)
 
     @staticmethod
@@ -171,8 +177,7 @@ class StackedLearner:
         for i, m in enumerate(self.members):
             m.updates += 1
             if not m.config.double_q and m.updates % m.config.target_update_interval == 0:
-                for p in self.params.values():
-                    p[1, i] = p[0, i]
+                self._flat[1, i] = self._flat[0, i]
         return stats
 
     def _compiled_gradients(self, x_slot: np.ndarray, whole: Transitions
@@ -182,9 +187,9 @@ class StackedLearner:
         if self._scale is not None:  # the kernels take the scaled observations, as QuantumQ's compiled path
             obs, next_obs = obs * self._scale, next_obs * self._scale
         p, c = self.params, self._circuit
+        phi, lam, nu = (np.ascontiguousarray(p[k].reshape((2 * size,) + p[k].shape[2:])) for k in ("phi", "lam", "nu"))
         stats, d_phi, d_lam, d_nu = self.kernels.stacked_update(
-            p["phi"].reshape((2 * size,) + p["phi"].shape[2:]), p["lam"].reshape((2 * size,) + p["lam"].shape[2:]),
-            p["nu"].reshape(2 * size, -1), x_slot, self.double_q, np.ascontiguousarray(obs),
+            phi, lam, nu, x_slot, self.double_q, np.ascontiguousarray(obs),
             np.ascontiguousarray(next_obs), whole.actions.reshape(size, -1), whole.rewards.reshape(size, -1),
             whole.terminated.reshape(size, -1), self.gamma, self.alpha, self.delta, self._arctan,
             c.cz_diagonal, c.observable_signs)
@@ -197,26 +202,39 @@ class StackedLearner:
         b1, b2 = self._betas
         for opt in optimizers:
             opt.t += 1
-        c1 = np.array([1.0 - b1**opt.t for opt in optimizers])
-        c2 = np.array([1.0 - b2**opt.t for opt in optimizers])
+        c1 = np.array([1.0 - b1**opt.t for opt in optimizers])[:, None]
+        c2 = np.array([1.0 - b2**opt.t for opt in optimizers])[:, None]
+        g = np.concatenate([grads[k].reshape(self.size, -1) for k in self.params], axis=1)  # (S, P)
+        coef = np.array(scales)[:, None] * self._rates  # each member's s * r, as Adam.step's
         one_slot = bool(np.all(x_slot == x_slot[0]))
-        for k, stack in self.params.items():
-            g = grads[k]
-            tail = (1,) * (g.ndim - 1)
-            coef = np.array([s * r for s, r in zip(scales, self._rates[k].tolist())]).reshape((-1,) + tail)
-            d1, d2 = c1.reshape((-1,) + tail), c2.reshape((-1,) + tail)
-            if one_slot:  # views: updated in place
-                param, m, v = stack[x_slot[0]], self.moments["m"][k][x_slot[0]], self.moments["v"][k][x_slot[0]]
-            else:
-                index = (x_slot, self._all)
-                param, m, v = stack[index], self.moments["m"][k][index], self.moments["v"][k][index]
-            m *= b1
-            m += (1.0 - b1) * g
-            v *= b2
-            v += (1.0 - b2) * g * g
-            param -= coef * (m / d1) / (np.sqrt(v / d2) + self._eps)
-            if not one_slot:
-                stack[index], self.moments["m"][k][index], self.moments["v"][k][index] = param, m, v
+        if one_slot:  # views: updated in place
+            param, m, v = self._flat[x_slot[0]], self._m_flat[x_slot[0]], self._v_flat[x_slot[0]]
+        else:
+            index = (x_slot, self._all)
+            param, m, v = self._flat[index], self._m_flat[index], self._v_flat[index]
+        m *= b1
+        m += (1.0 - b1) * g
+        v *= b2
+        v += (1.0 - b2) * g * g
+        param -= coef * (m / c1) / (np.sqrt(v / c2) + self._eps)
+        if not one_slot:
+            self._flat[index], self._m_flat[index], self._v_flat[index] = param, m, v
+
+
+def _flattened(stacks: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(flat, views)``: the stacks ``(2, S, ...)`` side by side in one array ``(2, S, P)``, and
+    each stack as a view of it (the same values).
+    """
+    first = next(iter(stacks.values()))
+    flat = np.concatenate([v.reshape(first.shape[:2] + (-1,)) for v in stacks.values()], axis=2)
+    views, start = {}, 0
+    for k, v in stacks.items():
+        width = v[0, 0].size
+        views[k] = flat[:, :, start:start + width].reshape(v.shape)
+        start += width
+        if not np.shares_memory(views[k], flat):
+            raise AssertionError("a flattened stack must be a view")
+    return flat, views
 
 
 def sample_batches(learners: Sequence[Learner], rows: np.ndarray, obs_dim: int, batch_size: int) -> Transitions:
