@@ -9,7 +9,9 @@ runs alone), process start, kernel cache load, evaluations and files included. T
 
 - ``training``: the training computation (one evaluation episode at the end, ``--select none``);
 - ``default``: ``cq2l train``'s own defaults (10 validation episodes every 1000 updates, FQE
-  selection over 5 candidates), whose per-member evaluations and selection are not stacked.
+  selection over 5 candidates); a group plays its members' validation episodes together
+  (``stacked.stacked_validation``) and scores all their candidates in one stacked FQE
+  (``selection.select_checkpoints``).
 
 The sizes are interleaved within each repeat (1, 2, 5, 10, 1, 2, ...) and each figure is the
 median over the repeats; ``ratio_to_one_run`` is the median time of S members over that of one
