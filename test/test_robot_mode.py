@@ -268,46 +268,6 @@ def test_policy_refuses_a_bad_mapping_or_a_model_of_another_shape_at_start(graph
 # ---- the round trip: drive and record -> transitions -> train -> serve -> drive ------------------
 
 
-class RobotRecorder:
-    """Records the robot's topics (typed) into a bag with ``cq2l_ros.robot.bags.TypedBagWriter``,
-    stamped by the node clock on arrival, as ``ros2 bag record joint_states cmd episode`` would.
-    """
-
-    TOPICS = {"joint_states": "sensor_msgs/msg/JointState", "cmd": "std_msgs/msg/Float64",
-              "episode": "std_msgs/msg/UInt32"}
-
-    def __init__(self, graph: Graph, path) -> None:
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-
-        from cq2l_ros.nodes.robot_io import message_type
-        from cq2l_ros.robot.bags import TypedBagWriter
-
-        self.node = graph.node("robot_recorder")
-        self.writer = TypedBagWriter(path, clock=lambda: self.node.get_clock().now().nanoseconds)
-        self.counts = dict.fromkeys(self.TOPICS, 0)
-        self.recording = True
-        latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        for topic, type_name in self.TOPICS.items():
-            self.writer.add_topic(topic, type_name)
-            self.node.create_subscription(message_type(type_name), topic, self._record(topic, type_name),
-                                          latched if topic == "episode" else QoSProfile(depth=1000), raw=True)
-
-    def _record(self, topic: str, type_name: str):
-        def record(raw: bytes) -> None:
-            if not self.recording:
-                return
-            self.writer.write(topic, None, self.writer.typestore.deserialize_cdr(raw, type_name))
-            self.counts[topic] += 1
-
-        return record
-
-    def stop(self):
-        """Stop recording; the bag's path."""
-        self.recording = False
-        return self.writer.close()
-
-
 def trained_checkpoint(transitions, updates: int, seed: int):
     """A CQ2L CartPole policy after ``updates`` updates on ``transitions``."""
     from cq2l_ros.learners import Learner, make_config
@@ -318,19 +278,33 @@ def trained_checkpoint(transitions, updates: int, seed: int):
     return learner.checkpoint({"updates": updates}, include_training_state=False)
 
 
-def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
-    from cq2l_ros.checkpoint import GreedyPolicy
+def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path, capsys):
+    from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+    from cq2l_ros.cli import main
     from cq2l_ros.data.bags import read_bag
+    from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode
     from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
+    from cq2l_ros.nodes.policy_node import PolicyNode
     from cq2l_ros.resources import BUNDLED_BAG
     from cq2l_ros.robot.transitions import read_robot_bag
 
     # A policy trained on the bundled (lock-step) bag drives the robot through the mapping.
     first = trained_checkpoint(read_bag(BUNDLED_BAG, 4, 2).transitions, 1000, seed=5)
-    node = policy_node(graph, checkpoint=str(first.save(tmp_path / "first.json")), subscribe_model=True)
-    recorder = RobotRecorder(graph, tmp_path / "robot_bag")
-    bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
-        interface="robot", episodes=2, rate_hz=100.0)))
+    # The policy and the robot exist (their publishers are in the graph) but do not run until the
+    # recorder is subscribed to all three topics, as one starts `ros2 bag record` before driving:
+    # it subscribes a topic only once a publisher of it is there, and would miss the first steps.
+    node = PolicyNode(context=graph.context, parameter_overrides=params(
+        mapping_file=MAPPING, checkpoint=str(first.save(tmp_path / "first.json"))))
+    bridge = GymBridgeNode(context=graph.context, parameter_overrides=params(interface="robot", episodes=2,
+                                                                             rate_hz=100.0))
+    bag = tmp_path / "robot_bag"
+    recorder = graph.add(BagRecorderNode(context=graph.context, parameter_overrides=params(
+        output=str(bag), topics=["joint_states", "cmd", "episode"], obs_dim=4, n_actions=2)))
+    # Also the latched episode 0 first: recorded after a state it would mark a reset inside episode 0.
+    assert graph.spin_until(lambda: len(recorder.subscribed) == 3 and recorder.counts["/episode"] == 1 and all(
+        s.get_publisher_count() > 0 for s in recorder.subscriptions if s.topic_name in recorder.subscribed))
+    graph.add(node)
+    graph.add(bridge)
     assert graph.spin_until(lambda: bridge.done.done(), 30)
     graph.spin_for(0.1)
     summary = bridge.summary()
@@ -339,7 +313,8 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
     assert summary["mean_return"] >= 50, summary["returns"]
     # A state may be dropped on the way (the policy reads the newest only), never answered unsafely.
     assert node.commands > 0.8 * bridge.steps and sum(node.safe.values()) == 0
-    bag = recorder.stop()
+    assert graph.spin_until(lambda: recorder.counts["/cmd"] == node.commands, 5)  # every command recorded
+    recorder.on_shutdown()
 
     # The log through the mapping: one transition per step that had its own command.
     transitions, counts = read_robot_bag(bag, MAPPING)
@@ -353,16 +328,25 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path):
         assert np.array_equal(transitions.obs[:extra], transitions.next_obs[:extra])
     assert np.all(transitions.rewards == 1.0) and np.all(np.isin(transitions.actions, [0, 1]))
     ended = [r < 200 for r in summary["returns"]]  # else truncated at 200 steps
-    assert counts.terminated == sum(ended)
-    assert counts.truncated == sum(not e for e in ended[:-1])  # the log's last episode has no next one
+    # A terminal step whose command reached the recorder only after the terminal state (a loaded
+    # machine) has no command in the log: its pair is dropped (no_command), and the episode then
+    # ends truncated at the reset if another one follows.
+    lost = sum(ended) - counts.terminated
+    assert 0 <= lost <= counts.no_command
+    assert 0 <= counts.truncated - sum(not e for e in ended[:-1]) <= lost  # the log's last episode has no next one
 
-    # Train on it, serve the new model (as the trainer does, on cq2l/policy_model), drive again.
+    # Train on the bag itself (`cq2l train BAG --mapping`), serve the new model (as the trainer
+    # does, on cq2l/policy_model), drive again.
     from std_msgs.msg import String
 
     from cq2l_ros.nodes.common import MODEL_QOS
 
-    second = trained_checkpoint(transitions, 300, seed=0)
-    publisher = recorder.node.create_publisher(String, "cq2l/policy_model", MODEL_QOS)
+    run = tmp_path / "run"
+    assert main(["train", str(bag), "--mapping", MAPPING, "--env", "CartPole-v0", "--steps", "300", "--seed", "0",
+                 "--eval-every", "0", "--select", "none", "--quiet", "--out", str(run)]) == 0
+    assert counts.line() in capsys.readouterr().err  # the same transitions the mapping gave above
+    second = Checkpoint.load(run / "checkpoint.json")
+    publisher = graph.node("trainer").create_publisher(String, "cq2l/policy_model", MODEL_QOS)
     publisher.publish(String(data=second.to_json(include_training_state=False)))
     assert graph.spin_until(lambda: node.models_loaded == 2)
     again = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(

@@ -280,7 +280,7 @@ class BagRecorderNode(Node):
 
     def _recorder(self, topic: str):
         def record(raw: bytes) -> None:
-            if self.done.done():
+            if self.done.done() or self.closed is not None:  # finished: a new bag would be refused
                 return
             if self.writer is None:
                 try:
