@@ -168,3 +168,28 @@ def test_a_topic_of_another_type_than_given_stops_the_recorder(graph, tmp_path):
     node = recorder(graph, output=str(tmp_path / "bag"), topics=["cmd:std_msgs/msg/UInt32"])
     assert graph.spin_until(lambda: node.done.done(), 5)
     assert node.exit_code == 2 and not node.subscribed and publisher.get_subscription_count() == 0
+
+
+def test_transitions_recording_writes_the_task_of_a_task_file(graph, tmp_path):
+    import numpy as np
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float32MultiArray
+
+    from cq2l_ros.data.bags import read_bag
+    from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
+    from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC
+    from cq2l_ros.task import TaskSpec
+
+    task_file = tmp_path / "task.yaml"
+    task_file.write_text("name: arm\nobs_dim: 7\nn_actions: 5\n")
+    node = recorder(graph, output=str(tmp_path / "bag"), task_file=str(task_file))
+    publisher = graph.node("sender").create_publisher(Float32MultiArray, TRANSITIONS_TOPIC, TRANSITIONS_QOS)
+    assert graph.spin_until(lambda: publisher.get_subscription_count() == 1)
+    rows = np.zeros((3, 2 * 7 + 4), dtype=np.float32)
+    rows[:, 7] = [0, 4, 2]  # actions
+    publisher.publish(deserialize_message(serialize_float32_multiarray_cdr(rows), Float32MultiArray))
+    assert graph.spin_until(lambda: node.writer is not None and node.writer.rows == 3)
+    node.on_shutdown()
+    contents = read_bag(tmp_path / "bag")
+    assert TaskSpec.from_dict(contents.metadata["task"]) == TaskSpec.from_yaml(task_file)
+    assert contents.metadata["obs_dim"] == 7 and contents.metadata["n_actions"] == 5 and len(contents.transitions) == 3
