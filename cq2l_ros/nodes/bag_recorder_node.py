@@ -108,7 +108,8 @@ class BagRecorderNode(Node):
         Param("output", "", "bag folder to create (required; must not exist)", attribute="output"),
         Param("storage", "mcap", "storage plugin", choices=STORAGES, attribute="storage"),
         Param("topics", [], "topics to record as they are, each 'name' or 'name:pkg/msg/Type' (type from the graph "
-              "when omitted), e.g. [joint_states, cmd, episode]; empty: cq2l/transitions, validated",
+              "when omitted), e.g. [joint_states, cmd, episode] (quote a typed entry: -p \"topics:=[joint_states, "
+              "'cmd:std_msgs/msg/Float64']\"); empty: cq2l/transitions, validated",
               attribute="topic_entries"),
         Param("max_messages", 0, "stop after this many messages (0: until shut down); a value already "
               "reached stops at the next message", minimum=0, live=True, attribute="max_messages"),
@@ -326,7 +327,7 @@ class BagRecorderNode(Node):
             else:
                 self.get_logger().info(f"wrote {path}: {writer.messages} messages, {writer.rows} transitions")
         elif not self.exit_code and self.closed is None:
-            self.get_logger().warning("no valid message received; no bag written")
+            self.get_logger().warning("no message recorded; no bag written")
 
 
 def main(args: list[str] | None = None) -> int:
