@@ -205,9 +205,9 @@ def fitted_q_evaluations(
                 x = inputs[i]
                 np.matmul(np.swapaxes(x, -1, -2), delta, out=grads[f"W{i}"])
                 np.sum(delta, axis=1, out=grads[f"b{i}"])
-                if i > 0:
-                    delta = np.matmul(delta, np.swapaxes(net[f"W{i}"], -1, -2))
-                    delta *= x > 0
+                if i > 0:  # W transposed into a contiguous copy and the ReLU mask as sign(x), x >= 0: faster, the same values
+                    delta = np.matmul(delta, np.ascontiguousarray(np.swapaxes(net[f"W{i}"], -1, -2)))
+                    delta *= np.sign(x)
             # optim.Adam.step, elementwise the same: m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g g,
             # param -= rate (m / c1) / (sqrt(v / c2) + eps).
             t += 1
