@@ -102,7 +102,6 @@ class _CartPoleBatch:
     """
 
     def __init__(self, unwrapped) -> None:
-        self.env = unwrapped
         e = unwrapped
         self.force_mag, self.polemass_length, self.total_mass = e.force_mag, e.polemass_length, e.total_mass
         self.gravity, self.length, self.masspole, self.tau = e.gravity, e.length, e.masspole, e.tau

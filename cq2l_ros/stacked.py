@@ -12,7 +12,11 @@ or the target network) of which every member's networks hold views, so
   passes of all ``S x B`` samples (each row with its member's parameters), every member's
   loss and one backward sweep, and returns every member's gradients;
 - one Adam step updates all members at once, elementwise as ``optim.Adam`` does, with each
-  member's own step count and learning-rate factor;
+  member's own step count and learning-rate factor (over one flat array ``(2, S, P)`` of
+  which the stacks are views);
+- each member's batches are drawn up to ``SAMPLE_BLOCK`` updates ahead in one call of its
+  Generator (the same numbers), and the validation episodes of all members are played
+  together, one batched Q-value pass per step (``stacked_validation``; the same returns);
 - the numpy backend (the reference) computes each member's gradients with its own
   ``Learner.gradients`` and shares the rest, so the stacked bookkeeping is tested on both.
 
