@@ -240,9 +240,11 @@ def test_policy_shots_and_noise_are_live_and_bad_values_change_nothing(graph, tm
     refused = client.set(noise="depol1=banana")
     assert not refused.successful and refused.reason.startswith("parameter noise:") and node.noise is None
     assert client.get("noise") == ""
-    for name, value in (("checkpoint", ""), ("seed", 9), ("queue_depth", 3), ("mapping_file", "x.yaml")):
+    for name, value in (("checkpoint", ""), ("seed", 9), ("queue_depth", 3)):
         refused = client.set(**{name: value})
         assert not refused.successful and "read-only" in refused.reason, name
+    refused = client.set(mapping_file="robot_cartpole.yaml")  # live, but no switch of interface (test_live_mapping)
+    assert not refused.successful and "interface" in refused.reason and client.get("mapping_file") == ""
     assert answers(2) == exact[:2]  # nothing changed
 
     assert client.set(shots=200).successful and node.shots == 200

@@ -82,6 +82,9 @@ class Param:
     given). Every other parameter is declared read-only, so a set is refused with a reason.
     ``convert`` turns the raw value into the one used (e.g. a noise string into a model) and
     raises ``ValueError`` with a reason to refuse it; it runs at start and on every set.
+    ``validate(node, value)`` checks a converted value against the running node (e.g. that a
+    new robot mapping fits the served model) and raises ``ValueError`` to refuse it; it runs on
+    every set, not at start (where the node is still being built).
     """
 
     name: str
@@ -94,6 +97,7 @@ class Param:
     attribute: str | None = None
     convert: Callable[[Any], Any] | None = None
     on_change: Callable[[Any, Any], None] | None = None
+    validate: Callable[[Any, Any], None] | None = None
 
     def __post_init__(self) -> None:
         if self.live and self.attribute is None and self.on_change is None:
@@ -186,15 +190,21 @@ def _on_set_parameters(node: Node, table: dict[str, Param], params: list[Paramet
         if spec is None or not spec.live:
             return SetParametersResult(successful=False, reason=f"parameter {param.name} is read-only: fixed at start")
         try:
-            accepted.append((spec, spec.check(param.value)))
+            value = spec.check(param.value)
+            if spec.validate is not None:
+                spec.validate(node, value)
         except ValueError as err:
-            return SetParametersResult(successful=False, reason=str(err))
-    for spec, value in accepted:
+            reason = str(err)
+            if not reason.startswith(f"parameter {spec.name}: "):
+                reason = f"parameter {spec.name}: {reason}"
+            return SetParametersResult(successful=False, reason=reason)
+        accepted.append((spec, value, param.value))
+    for spec, value, given in accepted:
         if spec.attribute is not None:
             setattr(node, spec.attribute, value)
         if spec.on_change is not None:
             spec.on_change(node, value)
-        node.get_logger().info(f"parameter {spec.name} set to {value!r}")
+        node.get_logger().info(f"parameter {spec.name} set to {given!r}")  # as given, not as converted
     return SetParametersResult(successful=True)
 
 

@@ -23,6 +23,16 @@ command, counted per reason in ``/diagnostics`` (``safe_<reason>``), when
   by more than ``disagreement_threshold`` (an out-of-distribution sign; the spread is
   published as ``disagreement_last`` / ``disagreement_max``);
 - ``non_finite``: a value is NaN or infinite, or the Q-values overflow.
+
+``mapping_file`` is live: a set loads and validates the new mapping (a file that does not
+load is refused with the mapping's one-line reason), refuses one whose observation size and
+action count do not fit the served model, and otherwise swaps the command side (action table,
+safe command, topic and type) between two observations in one reference assignment, with a new
+publisher only if the topic or type changed; new observation topics, types or synchronisation
+rebuild the subscriptions (the old ones are destroyed; the counters carry on). Switching
+between the ``observation`` / ``action`` interface and a mapping ('' to a file or back) is
+refused: it changes what the node subscribes and publishes under its clients, so it takes a
+restart.
 """
 
 from __future__ import annotations
@@ -56,7 +66,17 @@ from cq2l_ros.nodes.common import (
     diagnostic_array,
     run,
 )
-from cq2l_ros.nodes.robot_io import MappedCommand, MappedInputs, MemberValues, disagreement, mapping_path, now_ns
+from cq2l_ros.nodes.robot_io import (
+    MappedCommand,
+    MappedInputs,
+    MemberValues,
+    command_messages,
+    disagreement,
+    mapping_path,
+    message_type,
+    now_ns,
+    same_inputs,
+)
 from cq2l_ros.quantum.density import parse_noise
 
 REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
@@ -76,10 +96,42 @@ def _warn_period_changed(node: PolicyNode, period: float) -> None:
         node.inputs.warn_period = period
 
 
+def _load_mapping(name: str):
+    """The validated ``RobotMapping`` a ``mapping_file`` parameter names (None for ''); ``MappingError`` if not."""
+    if not name:
+        return None
+    from cq2l_ros.robot.mapping import RobotMapping
+
+    return RobotMapping.from_yaml(mapping_path(name))
+
+
+def _check_mapping(node: PolicyNode, mapping) -> None:
+    """Refuse (``ValueError``) a new mapping that switches the interface or does not fit the served model."""
+    if (mapping is None) != (node.mapping is None):
+        now, asked = ("a robot mapping", "the observation/action interface") if mapping is None else (
+            "the observation/action interface", "a robot mapping")
+        raise ValueError(f"the node serves {now}; switching the interface to {asked} at run time is refused "
+                         "(restart the node with the mapping_file wanted)")
+    if mapping is None:
+        return
+    policy = node.policy
+    if policy is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
+        raise ValueError(f"{mapping.path} gives {mapping.obs_dim} inputs and {mapping.n_actions} actions, the model "
+                         f"served takes {policy.obs_dim} and {policy.n_actions}")
+    command_messages(mapping)  # types rclpy has, values its messages take: nothing may fail in the swap
+    for spec in mapping.inputs:
+        message_type(spec.type_name)
+
+
+def _mapping_changed(node: PolicyNode, mapping) -> None:
+    if mapping is not None:
+        node.use_mapping(mapping)
+
+
 class PolicyNode(Node):
     """Serves a ``GreedyPolicy`` over DDS; models swap atomically between two observations."""
 
-    #: Live: the readout (shots, noise), q_values on or off, the safety threshold, warnings.
+    #: Live: the readout (shots, noise), q_values on or off, the mapping, the safety threshold, warnings.
     PARAMETERS = (
         Param("checkpoint", "", "checkpoint JSON to load at start ('' = none)", attribute="checkpoint_path"),
         Param("subscribe_model", True, "take new models from cq2l/policy_model", attribute="subscribe_model"),
@@ -98,7 +150,10 @@ class PolicyNode(Node):
               "N > 0 keeps the newest N", minimum=0),
         Param("mapping_file", "", "robot mapping YAML (a bare name is also looked up in the package's config "
               "folder): typed observation topics in, the action's command out, safe command ('' = observation / "
-              "action)", attribute="mapping_file"),
+              "action). Live: a new file's action table, safe command and topics take over from the next "
+              "observation; a file that does not load or does not fit the model is refused, and so is a switch "
+              "between '' and a file (restart for that)", live=True, convert=_load_mapping, on_change=_mapping_changed,
+              validate=_check_mapping),
         Param("disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
               "the greedy action differ by more than this (inf = never)", minimum=0.0, maximum=math.inf, live=True,
               attribute="disagreement_threshold"),
@@ -109,14 +164,9 @@ class PolicyNode(Node):
         values = declare_parameters(self, self.PARAMETERS)
         seed, period, depth = values["seed"], values["diagnostics_period"], values["queue_depth"]
         io_qos = OBSERVATION_QOS if depth == 0 else QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-        self.mapping = None
-        if self.mapping_file:
-            from cq2l_ros.robot.mapping import MappingError, RobotMapping
-
-            try:
-                self.mapping = RobotMapping.from_yaml(mapping_path(self.mapping_file))
-            except MappingError as err:
-                raise ValueError(f"parameter mapping_file: {err}") from None
+        mapping = values["mapping_file"]
+        #: With a mapping: its command side (``.mapping``, the table, the publisher), swapped whole.
+        self.command: MappedCommand | None = None
         self.rng = np.random.default_rng(seed)
         self.parser = VectorParser()
         self.policy: GreedyPolicy | None = None
@@ -139,12 +189,12 @@ class PolicyNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         # Raw subscription: the CDR bytes go through the package's strict parser, so any
         # malformed message is one counted rejection, never an exception in the executor.
-        if self.mapping is None:
+        if mapping is None:
             self.create_subscription(Float32MultiArray, OBSERVATION_TOPIC, self._guarded(self.on_observation), io_qos,
                                      raw=True)
         else:
-            self.command = MappedCommand(self, self.mapping)
-            self.inputs = MappedInputs(self, self.mapping, self.on_mapped_observation,
+            self.command = MappedCommand(self, mapping)
+            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation,
                                        warn_period=self.warn_period, guard=self._guarded)
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self._guarded(self.on_model), MODEL_QOS)
@@ -157,6 +207,33 @@ class PolicyNode(Node):
         self.get_logger().info(
             f"policy ready: model {'loaded' if self.policy else 'awaited on ' + MODEL_TOPIC}, shots={self.shots}"
         )
+
+    @property
+    def mapping(self):
+        """The robot mapping in use (None: the observation/action interface)."""
+        command = self.command
+        return command.mapping if command is not None else None
+
+    def use_mapping(self, mapping) -> None:
+        """Serve through ``mapping`` from the next observation on (checked by ``_check_mapping``):
+        the command side in one assignment, the inputs rebuilt only if their topics changed.
+        """
+        old = self.command
+        publisher = old.publisher if old.same_topic(mapping) else None
+        self.command = MappedCommand(self, mapping, publisher=publisher)  # one assignment: the whole table
+        if publisher is None:
+            self.destroy_publisher(old.publisher)
+        if same_inputs(self.inputs.mapping, mapping):
+            self.inputs.mapping = mapping
+        else:
+            previous = self.inputs
+            previous.destroy()
+            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation, warn_period=self.warn_period,
+                                       guard=self._guarded)
+            self.inputs.skipped, self.inputs.received = previous.skipped, previous.received
+        self.get_logger().info(f"mapping {mapping.path}: {mapping.obs_dim} inputs from "
+                               f"{', '.join(x.topic for x in mapping.inputs)}, {mapping.n_actions} commands on "
+                               f"{mapping.command.topic} ({mapping.command.type_name})")
 
     def _guarded(self, callback: Callable[..., None]) -> Callable[..., None]:
         """``callback`` with any exception counted and logged (throttled) instead of ending the
@@ -181,7 +258,7 @@ class PolicyNode(Node):
         if mapping is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
             raise CheckpointError(f"{source}: the model takes {policy.obs_dim} inputs and {policy.n_actions} actions, "
                                   f"the mapping {mapping.path} gives {mapping.obs_dim} and {mapping.n_actions}")
-        self.member_values = MemberValues(policy) if mapping is not None else None
+        self.member_values = MemberValues(policy)  # cheap; a mapped answer reads each network
         self.policy = policy  # one assignment: the next observation sees the whole new model
         self.models_loaded += 1
         self.model_info = {
@@ -271,31 +348,32 @@ class PolicyNode(Node):
     def on_mapped_observation(self, obs: np.ndarray, stamp_ns: int) -> None:
         """Answer a robot observation with the greedy action's command, or the safe command."""
         start = time.perf_counter()
-        mapping, values_of = self.mapping, self.member_values
+        command, values_of = self.command, self.member_values  # one table for the whole answer
+        mapping = command.mapping
         age = (now_ns(self) - stamp_ns) * 1e-9
         if mapping.max_age is not None and age > mapping.max_age:
-            self._answer_safe("stale", stamp_ns, f"observation {age:.3f}s old, max_age {mapping.max_age:g}s")
+            self._answer_safe(command, "stale", stamp_ns, f"observation {age:.3f}s old, max_age {mapping.max_age:g}s")
             return
         if values_of is None:
-            self._answer_safe("no_model", stamp_ns, "no model yet")
+            self._answer_safe(command, "no_model", stamp_ns, "no model yet")
             return
         if not np.all(np.isfinite(obs)):
-            self._answer_safe("non_finite", stamp_ns, f"observation {obs.tolist()} is not finite")
+            self._answer_safe(command, "non_finite", stamp_ns, f"observation {obs.tolist()} is not finite")
             return
         values = values_of(obs, self.shots, self.rng, self.noise)
         q = values.mean(axis=0)
         if not all(-FLOAT32_MAX <= v <= FLOAT32_MAX for v in q.tolist()):
             self.nonfinite_q += 1
-            self._answer_safe("non_finite", stamp_ns, f"Q-values {q.tolist()} are not finite in float32")
+            self._answer_safe(command, "non_finite", stamp_ns, f"Q-values {q.tolist()} are not finite in float32")
             return
         action, spread = disagreement(values)
         self.disagreement_last, self.disagreement_max = spread, max(self.disagreement_max, spread)
         try:
             if spread > self.disagreement_threshold:
-                self._answer_safe("disagreement", stamp_ns, f"the networks differ by {spread:.4g} on the greedy "
+                self._answer_safe(command, "disagreement", stamp_ns, f"the networks differ by {spread:.4g} on the greedy "
                                   f"action's value (threshold {self.disagreement_threshold:g})")
             else:
-                self.command.publish(action, stamp_ns)
+                command.publish(action, stamp_ns)
                 self.commands += 1
             if self.publish_q_values:
                 self.q_pub.publish(serialize_vector_cdr(q, "action"))
@@ -306,11 +384,11 @@ class PolicyNode(Node):
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
 
-    def _answer_safe(self, reason: str, stamp_ns: int, detail: str) -> None:
+    def _answer_safe(self, command: MappedCommand, reason: str, stamp_ns: int, detail: str) -> None:
         self.safe[reason] += 1
         self.get_logger().warning(f"safe command ({reason}): {detail}", throttle_duration_sec=self.warn_period)
         try:
-            self.command.publish(None, stamp_ns)
+            command.publish(None, stamp_ns)
         except RCLError as err:
             self.publish_failures += 1
             self.get_logger().warning(f"safe command not published: {err}", throttle_duration_sec=self.warn_period)

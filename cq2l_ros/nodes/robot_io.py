@@ -13,7 +13,7 @@ rclpy; this module is the rclpy side of it, so ``policy_node`` and the robot-mod
   and skipped.
 - ``MappedCommand``: the command publisher, one message per action plus the safe command,
   built once; each answer carries the stamp of the observation it answers when the command
-  type has a header.
+  type has a header. One object per mapping, so a live change swaps it whole.
 - ``MemberValues``: the Q-values of each network of a served policy (their mean is the
   policy's), for the A/B disagreement that marks an observation out of distribution.
 """
@@ -126,8 +126,16 @@ class MappedInputs:
         self.on_headers = mapping.sync_on_headers
         qos = QoSProfile(depth=depth, reliability=SENSOR_QOS.reliability)
         guard = guard or (lambda callback: callback)  # e.g. the node's: count an exception, never end the node
-        for spec in mapping.inputs:
+        self.subscriptions = [
             node.create_subscription(message_type(spec.type_name), spec.topic, guard(self._callback(spec.topic)), qos)
+            for spec in mapping.inputs
+        ]
+
+    def destroy(self) -> None:
+        """Destroy the subscriptions (a new mapping's inputs replace them)."""
+        for subscription in self.subscriptions:
+            self.node.destroy_subscription(subscription)
+        self.subscriptions = []
 
     def _callback(self, topic: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
@@ -159,18 +167,45 @@ class MappedInputs:
         return sum(self.skipped.values())
 
 
-class MappedCommand:
-    """The mapping's command publisher: ``publish(index, stamp_ns)``, ``publish_safe(stamp_ns)``."""
+def same_inputs(a: RobotMapping, b: RobotMapping) -> bool:
+    """Whether ``a`` and ``b`` subscribe the same topics, types and synchronisation (fields may differ)."""
+    return ([(x.topic, x.type_name) for x in a.inputs] == [(x.topic, x.type_name) for x in b.inputs]
+            and a.sync == b.sync)
 
-    def __init__(self, node: Node, mapping: RobotMapping, qos: QoSProfile = COMMAND_QOS) -> None:
-        spec = mapping.command
-        msg_type = message_type(spec.type_name)
-        self.node = node
+
+def command_messages(mapping: RobotMapping) -> tuple[type, list[Any], Any]:
+    """The command type, one message per action and the safe command of ``mapping``; ``ValueError``
+    (one line) for a type rclpy does not have or a value its message refuses.
+    """
+    msg_type = message_type(mapping.command.type_name)
+    try:
+        actions = [fill_message(msg_type(), mapping.command_fields(i)) for i in range(mapping.n_actions)]
+        return msg_type, actions, fill_message(msg_type(), mapping.safe_fields())
+    except (TypeError, AssertionError, AttributeError) as err:  # what rclpy's setters raise
+        raise ValueError(f"command: {mapping.command.type_name} refuses a value ({type(err).__name__}: {err})") \
+            from None
+
+
+class MappedCommand:
+    """The mapping's command side: ``publish(index, stamp_ns)`` (None: the safe command).
+
+    One object holds the mapping, the action table's messages, the safe command and the
+    publisher, so a new mapping replaces all of it in one reference assignment. ``publisher``
+    reuses a publisher of the same topic and type (a live change of the table alone).
+    """
+
+    def __init__(self, node: Node, mapping: RobotMapping, qos: QoSProfile = COMMAND_QOS,
+                 publisher: Any = None) -> None:
+        msg_type, self.actions, self.safe = command_messages(mapping)  # built once: an answer only stamps
+        self.node, self.mapping = node, mapping
         self.stamped = has_header(msg_type)
-        # Built once: an answer only sets the stamp on the hot path.
-        self.actions = [fill_message(msg_type(), mapping.command_fields(i)) for i in range(mapping.n_actions)]
-        self.safe = fill_message(msg_type(), mapping.safe_fields())
-        self.publisher = node.create_publisher(msg_type, spec.topic, qos)
+        self.publisher = publisher if publisher is not None else node.create_publisher(
+            msg_type, mapping.command.topic, qos)
+
+    def same_topic(self, mapping: RobotMapping) -> bool:
+        """Whether ``mapping`` commands on this publisher's topic with its type."""
+        own = self.mapping.command
+        return (own.topic, own.type_name) == (mapping.command.topic, mapping.command.type_name)
 
     def publish(self, index: int | None, stamp_ns: int) -> None:
         """Publish action ``index``'s command (None: the safe command), stamped ``stamp_ns`` if it has a header."""
