@@ -67,6 +67,30 @@ def test_a_new_action_table_takes_effect_on_the_next_answer(graph, tmp_path, che
     assert node.command.publisher is publisher  # same topic and type: the same publisher
     robot.send(graph, age=1.0)
     assert robot.commands[-1].data == 0.0 and node.safe["stale"] == 1  # the safe command still works
+    # The same path again reloads the file: an edited table is taken in place.
+    edited = open(doubled).read().replace("2.0}", "4.0}").replace("safe: {data: 0.0}", "safe: {data: 0.5}")
+    open(doubled, "w").write(edited)
+    assert client.set(mapping_file=doubled).successful
+    robot.send(graph)
+    assert robot.commands[-1].data == 4 * first
+    robot.send(graph, age=1.0)
+    assert robot.commands[-1].data == 0.5
+
+
+def test_without_a_model_any_size_is_taken_and_the_model_must_fit_it(graph, tmp_path, checkpoint):
+    from std_msgs.msg import String
+
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.nodes.common import MODEL_QOS
+
+    node = policy_node(graph, subscribe_model=True)
+    client = ParamClient(graph, "policy_node")
+    three = variant(tmp_path, "three.yaml", ("- {data: 1.0}", "- {data: 1.0}\n    - {data: 0.5}"))
+    assert client.set(mapping_file=three).successful and node.mapping.n_actions == 3
+    models = graph.node("trainer").create_publisher(String, "cq2l/policy_model", MODEL_QOS)
+    models.publish(String(data=Checkpoint.load(checkpoint).to_json()))
+    assert graph.spin_until(lambda: node.models_rejected == 1, 5)  # 2 actions: does not fit the table of 3
+    assert node.policy is None
 
 
 def test_a_bad_file_or_a_mapping_that_does_not_fit_is_refused_and_the_old_table_serves(graph, tmp_path, checkpoint):

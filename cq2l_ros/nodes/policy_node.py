@@ -25,8 +25,9 @@ command, counted per reason in ``/diagnostics`` (``safe_<reason>``), when
 - ``non_finite``: a value is NaN or infinite, or the Q-values overflow.
 
 ``mapping_file`` is live: a set loads and validates the new mapping (a file that does not
-load is refused with the mapping's one-line reason), refuses one whose observation size and
-action count do not fit the served model, and otherwise swaps the command side (action table,
+load is refused with the mapping's one-line reason; the same path again reloads an edited file),
+refuses one whose observation size and action count do not fit the served model (with no model
+yet any is taken, and a model must then fit it), and otherwise swaps the command side (action table,
 safe command, topic and type) between two observations in one reference assignment, with a new
 publisher only if the topic or type changed; new observation topics, types or synchronisation
 rebuild the subscriptions (the old ones are destroyed; the counters carry on). Switching
