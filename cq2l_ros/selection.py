@@ -6,7 +6,11 @@ Two criteria, each a score where higher is better:
   Q-network fitted to ``r + gamma * Q_target(s', pi(s'))`` on the held-out transitions, the
   target network refreshed every ``steps_per_iteration`` updates; the score is the
   estimated value of the policy at the held-out episodes' first states,
-  mean ``Q(s0, pi(s0))`` (d3rlpy's initial-state value estimation).
+  mean ``Q(s0, pi(s0))`` (d3rlpy's initial-state value estimation). The criterion evaluates
+  at a discount whose horizon covers the task's episodes (``evaluation_discount``:
+  ``1 - 1 / (2 * max_episode_steps)``, 0.9975 on CartPole-v0), not at the learner's 0.99:
+  with a horizon of 100 steps every policy that survives more than about 100 steps of a
+  200-step episode gets nearly the same value (``scripts/fqe_horizon.py``).
 - ``td``: minus the mean Huber TD error of the policy's own Q-values on the held-out
   transitions (target ``r + gamma * Q(s', argmax_a Q(s', a))``, as the learners bootstrap);
   cheap, one pass of the Q-function, deterministic. The conservative gap
@@ -46,6 +50,10 @@ class FQEConfig:
     batch_size: int = 256
     learning_rate: float = 1e-3
     seed: int = 0
+    #: The discount FQE evaluates at, when given; ``None``: the discount passed in, which the
+    #: criteria (``score``, ``select_checkpoint(s)``, ``DeploymentGate``) derive from the task's
+    #: episode length by ``evaluation_discount``.
+    discount: float | None = None
 
 
 @dataclass
@@ -54,10 +62,34 @@ class FQEResult:
 
     value: float  # mean Q(s0, pi(s0)) over the episodes' first states
     td_loss: float  # mean squared error of the last iteration, in the data's reward units
+    all_states_value: float = float("nan")  # mean Q(s, pi(s)) over every held-out state (a diagnostic)
 
 
 def _episode_starts(data: Transitions) -> np.ndarray:
     return data.obs[[start for start, _ in data.episode_bounds()]]
+
+
+def evaluation_discount(gamma: float, max_episode_steps: int | None = None, data: Transitions | None = None,
+                        config: FQEConfig | None = None) -> float:
+    """The discount the FQE criterion evaluates a policy at: ``config.discount`` when given,
+    else ``1 - 1 / (2 T)`` (an effective horizon of twice the episode length ``T``), never
+    below the learner's ``gamma``. ``T`` is the task's ``max_episode_steps`` where known, else
+    the longest episode of ``data`` (the time limit, if any held-out episode reached it);
+    with neither, ``gamma``.
+    """
+    if config is not None and config.discount is not None:
+        return float(config.discount)
+    horizon = max_episode_steps
+    if horizon is None and data is not None and len(data):
+        horizon = max(stop - start for start, stop in data.episode_bounds())
+    if not horizon:
+        return float(gamma)
+    return max(float(gamma), 1.0 - 1.0 / (2.0 * horizon))
+
+
+def _task_horizon(checkpoint: object) -> int | None:
+    """The episode length of a checkpoint's task, if it names one."""
+    return getattr(getattr(checkpoint, "task", None), "max_episode_steps", None)
 
 
 def fitted_q_evaluation(
@@ -67,8 +99,8 @@ def fitted_q_evaluation(
     config: FQEConfig | None = None,
     n_actions: int | None = None,
 ) -> FQEResult:
-    """Estimate the discounted value of ``policy`` (observations ``(B, D)`` -> actions
-    ``(B,)``) from ``data`` alone.
+    """Estimate the value of ``policy`` (observations ``(B, D)`` -> actions ``(B,)``),
+    discounted by ``gamma`` (``config.discount`` if given), from ``data`` alone.
 
     Inputs are standardised over ``data`` and targets divided by
     ``max|r| / (1 - gamma)`` (so the network fits values of order one); the policy's
@@ -78,6 +110,7 @@ def fitted_q_evaluation(
     config = config or FQEConfig()
     if len(data) == 0:
         raise ValueError("fitted Q evaluation needs transitions")
+    gamma = gamma if config.discount is None else config.discount
     n_actions = n_actions or int(max(data.actions.max(), np.max(policy(data.obs[:1]))) + 1)
     mean, std = data.obs.mean(axis=0), data.obs.std(axis=0)
     std = np.where(std > 1e-8, std, 1.0)
@@ -116,7 +149,8 @@ def fitted_q_evaluation(
     start_q = net.forward((starts - mean) / std)[0]
     start_actions = np.asarray(policy(starts), dtype=np.int64)
     value = float(np.mean(np.clip(start_q[np.arange(len(starts)), start_actions], low, high))) * scale
-    return FQEResult(value, loss * scale**2)
+    all_q = np.clip(net.forward(obs)[0][every, np.asarray(policy(data.obs), dtype=np.int64)], low, high)
+    return FQEResult(value, loss * scale**2, float(np.mean(all_q)) * scale)
 
 
 def fitted_q_evaluations(
@@ -126,9 +160,10 @@ def fitted_q_evaluations(
     config: FQEConfig | None = None,
     n_actions: int | None = None,
 ) -> list[FQEResult]:
-    """``fitted_q_evaluation`` of every policy (policy ``i`` with discount ``gammas[i]``) in
-    one computation: the networks carry a leading axis, one per policy, each step's products
-    in one batched ``matmul`` and one Adam step over all. Every network starts from the same
+    """``fitted_q_evaluation`` of every policy (policy ``i`` with discount ``gammas[i]``, or
+    ``config.discount`` for all if given) in one computation: the networks carry a leading
+    axis, one per policy, each step's products in one batched ``matmul`` and one Adam step
+    over all. Every network starts from the same
     ``MLPQ(seed=config.seed)`` and trains on the batches of one ``default_rng(config.seed)``,
     exactly as each does alone (the same seed, so the same draws); the results agree with
     ``fitted_q_evaluation`` to rounding (``test_selection``).
@@ -140,6 +175,8 @@ def fitted_q_evaluations(
         raise ValueError(f"{len(policies)} policies but {len(gammas)} discounts")
     if not policies:
         return []
+    if config.discount is not None:
+        gammas = [config.discount] * len(policies)
     if n_actions is None:
         counts = {int(max(data.actions.max(), np.max(p(data.obs[:1]))) + 1) for p in policies}
         if len(counts) != 1:
@@ -232,7 +269,10 @@ def fitted_q_evaluations(
     start_q = forward(net, (starts - mean) / std)[0]
     start_actions = np.array([np.asarray(p(starts), dtype=np.int64) for p in policies])
     picked = np.clip(start_q[networks, np.arange(len(starts))[None], start_actions], low, high)
-    return [FQEResult(float(np.mean(picked[i])) * float(scales[i]), float(loss[i]) * float(scales[i]) ** 2)
+    all_actions = np.array([np.asarray(p(data.obs), dtype=np.int64) for p in policies])
+    all_q = np.clip(forward(net, obs)[0][networks, every[None], all_actions], low, high)
+    return [FQEResult(float(np.mean(picked[i])) * float(scales[i]), float(loss[i]) * float(scales[i]) ** 2,
+                      float(np.mean(all_q[i])) * float(scales[i]))
             for i in range(size)]
 
 
@@ -262,13 +302,18 @@ def score(
     criterion: str,
     gamma: float,
     fqe: FQEConfig | None = None,
+    max_episode_steps: int | None = None,
 ) -> float:
-    """The offline score of the greedy policy of ``q_values`` by ``criterion`` (higher is better)."""
+    """The offline score of the greedy policy of ``q_values`` by ``criterion`` (higher is
+    better). ``gamma`` is the learner's discount: the TD criterion's, and FQE's floor (FQE
+    evaluates at ``evaluation_discount(gamma, max_episode_steps, data, fqe)``).
+    """
     if criterion == "td":
         return -held_out_td(q_values, data, gamma)["td_loss"]
     if criterion == "fqe":
         n_actions = int(np.shape(q_values(data.obs[:1]))[1])
-        return fitted_q_evaluation(greedy(q_values), data, gamma, fqe, n_actions).value
+        discount = evaluation_discount(gamma, max_episode_steps, data, fqe)
+        return fitted_q_evaluation(greedy(q_values), data, discount, fqe, n_actions).value
     raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
 
 
@@ -300,11 +345,12 @@ def select_checkpoint(
     fqe: FQEConfig | None = None,
 ) -> Selection:
     """Score every candidate on ``held_out`` and pick the best; a tie goes to the later one
-    (candidates are in training order, the final one last).
+    (candidates are in training order, the final one last). FQE evaluates at the discount of
+    the candidate's task horizon (``evaluation_discount``).
     """
     if not candidates:
         raise ValueError("no candidate checkpoints")
-    scores = [score(checkpoint_q_values(c), held_out, criterion, gamma, fqe) for c in candidates]
+    scores = [score(checkpoint_q_values(c), held_out, criterion, gamma, fqe, _task_horizon(c)) for c in candidates]
     best = max(range(len(scores)), key=lambda i: (scores[i], i))
     return Selection(criterion, best, scores)
 
@@ -331,7 +377,8 @@ def select_checkpoints(
     counts = {int(np.shape(q(held_out.obs[:1]))[1]) for q in q_values}
     if len(counts) != 1:  # mixed action spaces: each run alone
         return [select_checkpoint(g, held_out, criterion, gamma, fqe) for g, gamma in zip(groups, gammas)]
-    flat_gammas = [gamma for g, gamma in zip(groups, gammas) for _ in g]
+    flat_gammas = [evaluation_discount(gamma, _task_horizon(c), held_out, fqe) for g, gamma in zip(groups, gammas)
+                   for c in g]
     values = [r.value for r in fitted_q_evaluations(policies, held_out, flat_gammas, fqe, counts.pop())]
     selections, start = [], 0
     for g in groups:
@@ -372,7 +419,8 @@ class DeploymentGate:
         self._scored_version: int | None = None
 
     def _score(self, checkpoint: Checkpoint, held_out: Transitions) -> float:
-        return score(checkpoint_q_values(checkpoint), held_out, self.criterion, self.gamma, self.fqe)
+        return score(checkpoint_q_values(checkpoint), held_out, self.criterion, self.gamma, self.fqe,
+                     _task_horizon(checkpoint))
 
     def consider(self, candidate: Checkpoint, held_out: Transitions, version: int = 0) -> bool:
         """Whether ``candidate`` may be served (then it is the served model from now on). With

@@ -267,3 +267,91 @@ def test_select_checkpoints_scores_every_run_as_select_checkpoint_does():
         np.testing.assert_allclose(chosen.scores, alone.scores, rtol=0, atol=1e-10)
     assert [s.scores for s in select_checkpoints(runs, cartpole_like, "td", gammas)] == [
         select_checkpoint(run, cartpole_like, "td", gamma).scores for run, gamma in zip(runs, gammas)]
+
+
+LONG_STATES = 40  # the long chain's length: its episodes take about 2 * LONG_STATES steps
+MOVE, WAIT = 0, 1
+
+
+def long_chain(episodes: int = 30, seed: int = 0) -> Transitions:
+    """A chain 0 -> 1 -> ... -> LONG_STATES (terminal) where MOVE goes on with reward 1 and WAIT
+    stays with reward 0, like surviving a step or not; one-hot observations, uniform random
+    behaviour, a time limit of 4 * LONG_STATES steps, so each state-action pair appears often.
+    """
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(episodes):
+        state = 0
+        for t in range(4 * LONG_STATES):
+            action = int(rng.integers(2))
+            nxt = state + 1 if action == MOVE else state
+            terminated = nxt == LONG_STATES
+            rows.append((state, action, float(action == MOVE), nxt, terminated,
+                         t == 4 * LONG_STATES - 1 and not terminated))
+            state = nxt
+            if terminated:
+                break
+    eye = np.eye(LONG_STATES + 1)
+    s, a, r, s2, term, trunc = (np.array(c) for c in zip(*rows))
+    return Transitions(eye[s], a.astype(np.int64), r, eye[s2], term.astype(bool), trunc.astype(bool))
+
+
+def moves_until(k: int):
+    """Q-values whose greedy policy MOVEs up to state ``k`` and WAITs from there: ``k`` rewards."""
+    return lambda obs: np.where((np.argmax(obs, axis=1) < k)[:, None], [1.0, 0.0], [0.0, 1.0])
+
+
+LONG_FQE = FQEConfig(iterations=150, steps_per_iteration=10, learning_rate=3e-3)
+
+
+def test_fqe_scores_at_a_discount_that_covers_the_task_horizon():
+    from cq2l_ros.selection import evaluation_discount
+
+    assert evaluation_discount(0.99, 200) == pytest.approx(1 - 1 / 400)  # CartPole-v0
+    assert evaluation_discount(0.99, 500) == pytest.approx(1 - 1 / 1000)  # Acrobot-v1
+    assert evaluation_discount(0.99, 20) == 0.99  # short tasks: never shorter than the learner's
+    data = chain_mdp(40)
+    longest = max(b - a for a, b in data.episode_bounds())
+    assert evaluation_discount(0.9, None, data) == pytest.approx(max(0.9, 1 - 1 / (2 * longest)))
+    assert evaluation_discount(0.9, None) == 0.9  # nothing known: the learner's
+    assert evaluation_discount(0.9, 200, config=FQEConfig(discount=0.95)) == 0.95  # given: it wins
+
+
+@pytest.mark.parametrize("k", [LONG_STATES // 2, LONG_STATES, 0])
+def test_fqe_recovers_the_true_value_over_a_long_horizon(k):
+    from cq2l_ros.selection import evaluation_discount
+
+    data = long_chain()
+    discount = evaluation_discount(0.9, LONG_STATES)  # 1 - 1 / 120: well beyond 1 / (1 - 0.9)
+    true_value = (1 - discount**k) / (1 - discount)
+    estimate = score(moves_until(k), data, "fqe", 0.9, LONG_FQE, max_episode_steps=LONG_STATES)
+    assert estimate == pytest.approx(true_value, abs=0.05 * 1 / (1 - discount))
+    assert estimate == fitted_q_evaluation(
+        lambda obs: np.argmax(moves_until(k)(obs), axis=1), data, discount, LONG_FQE, n_actions=2).value
+
+
+class TaskCheckpoint(FakeCheckpoint):
+    """A FakeCheckpoint whose task has an episode length."""
+
+    def __init__(self, q, max_episode_steps):
+        super().__init__(q)
+        self.task = type("Task", (), {"max_episode_steps": max_episode_steps})()
+
+
+def test_selection_and_the_gate_score_fqe_at_the_candidates_task_horizon(monkeypatch):
+    from cq2l_ros import selection
+    from cq2l_ros.selection import DeploymentGate, select_checkpoints
+
+    monkeypatch.setattr(selection, "checkpoint_q_values", lambda c: c.q)
+    data = long_chain(10)
+    config = FQEConfig(iterations=10)
+    candidates = [TaskCheckpoint(moves_until(k), LONG_STATES) for k in (10, 40)]
+    expected = [score(c.q, data, "fqe", 0.9, config, max_episode_steps=LONG_STATES) for c in candidates]
+    at_learners = [score(c.q, data, "fqe", 0.9, FQEConfig(iterations=10, discount=0.9)) for c in candidates]
+    assert all(a < e for a, e in zip(at_learners, expected))  # the longer horizon counts more steps
+    assert select_checkpoint(candidates, data, "fqe", 0.9, config).scores == expected
+    stacked = select_checkpoints([candidates], data, "fqe", [0.9], config)[0].scores
+    np.testing.assert_allclose(stacked, expected, rtol=0, atol=1e-10)
+    gate = DeploymentGate("fqe", 0.9, fqe=config)
+    assert gate.consider(candidates[0], data)
+    assert gate.served_score == expected[0]
