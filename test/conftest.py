@@ -20,8 +20,19 @@ limit_threads()
 
 # Property tests: a fixed example sequence by default, so a CI run is reproducible; set
 # CQ2L_HYPOTHESIS=explore to search new examples (and run it often before a release).
+import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
 
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
 settings.register_profile("explore", deadline=None, max_examples=2000, print_blob=True)
 settings.load_profile("explore" if os.environ.get("CQ2L_HYPOTHESIS") == "explore" else "ci")
+
+
+@pytest.fixture
+def graph():
+    """A private rclpy context with its executor (test/rosutil.Graph), closed after the test."""
+    from rosutil import Graph
+
+    g = Graph()
+    yield g
+    g.close()

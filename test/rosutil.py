@@ -49,3 +49,10 @@ class Graph:
             node.destroy_node()
         self.executor.shutdown()
         rclpy.try_shutdown(context=self.context)
+
+
+def params(**values) -> list:
+    """Node parameter overrides from keyword arguments (``parameter_overrides=params(a=1)``)."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter(k, value=v) for k, v in values.items()]

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 from rclpy.parameter import Parameter
 from rosutil import Graph
 from std_msgs.msg import Float32MultiArray
@@ -19,12 +18,6 @@ from stress_bridge import OBS_DIM, FaultyPolicy, action_for, mispairings  # noqa
 # Margins of a quarter second: timers in a loaded test process fire up to ~0.1 s late.
 TIMEOUT, GRACE = 0.05, 0.25
 
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
 
 
 def start_bridge(graph: Graph, episodes: int):

@@ -8,19 +8,12 @@ from pathlib import Path
 import pytest
 import yaml
 from rclpy.parameter import Parameter
-from rosutil import Graph
 
 from cq2l_ros.cli import build_parser, train_config
 from cq2l_ros.learners import PRESETS, LearnerConfig, make_config, settings
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
 
 
 def trainer(graph, **values):

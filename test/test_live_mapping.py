@@ -11,19 +11,11 @@ import re
 import numpy as np
 import pytest
 from geometry_msgs.msg import TwistStamped
-from rosutil import Graph
 from sensor_msgs.msg import JointState
 from test_parameters import ParamClient, params
 from test_robot_mode import MAPPING, STATE, Robot, joint_state, policy_node
 
 from cq2l_ros.nodes.robot_io import COMMAND_QOS
-
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
 
 
 @pytest.fixture

@@ -6,8 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from rclpy.parameter import Parameter
-from rosutil import Graph
+from rosutil import Graph, params
 from std_msgs.msg import Float32MultiArray, Int32, String
 from test_bags import make_transitions
 
@@ -16,17 +15,6 @@ from cq2l_ros.data.bags import read_bag, write_bag
 from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
 from cq2l_ros.learners import Learner, make_config
 from cq2l_ros.nodes.common import IO_QOS, MODEL_QOS, TRANSITIONS_QOS, float_array_msg
-
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
-
-
-def params(**values):
-    return [Parameter(k, value=v) for k, v in values.items()]
 
 
 def model_json(seed=0, updates=0):

@@ -8,30 +8,18 @@ wrong type is refused with a reason and changes nothing, a read-only parameter i
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from builtin_interfaces.msg import Time
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from rosutil import Graph
+from rosutil import Graph, params
 from std_msgs.msg import Float32MultiArray, Int32, String
 from test_bags import make_transitions
 
 from cq2l_ros.data.bags import iter_bag_messages, write_bag
 from cq2l_ros.data.codec import serialize_float32_multiarray_cdr
 from cq2l_ros.nodes.common import TRANSITIONS_QOS
-
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
-
-
-def params(**values):
-    return [Parameter(k, value=v) for k, v in values.items()]
 
 
 class ParamClient:

@@ -57,12 +57,6 @@ from rosutil import Graph  # noqa: E402
 SIM_START_NS = 1000 * 10**9  # a sim time far from the wall clock's
 
 
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
-
 
 def recorder(graph: Graph, **values):
     from cq2l_ros.nodes.bag_recorder_node import BagRecorderNode

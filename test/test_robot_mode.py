@@ -9,25 +9,13 @@ import json
 import numpy as np
 import pytest
 from geometry_msgs.msg import Twist
-from rclpy.parameter import Parameter
-from rosutil import Graph
+from rosutil import Graph, params
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float64, UInt32
 
 from cq2l_ros import protocol
 from cq2l_ros.evaluation import make_env
 from cq2l_ros.nodes.robot_io import COMMAND_QOS, SENSOR_QOS
-
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
-
-
-def params(**values):
-    return [Parameter(k, value=v) for k, v in values.items()]
 
 
 def play_directly(controller, episodes: int, env_id: str = "CartPole-v0", split: str = protocol.VALIDATION,

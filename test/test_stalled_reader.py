@@ -7,9 +7,7 @@ import subprocess
 import sys
 import time
 
-import pytest
 from rclpy.parameter import Parameter
-from rosutil import Graph
 from std_msgs.msg import Float32MultiArray, Int32
 
 from cq2l_ros.learners import Learner, make_config
@@ -26,12 +24,6 @@ node.create_subscription(Int32, "action", lambda _m: None, IO_QOS)
 rclpy.spin(node)
 """
 
-
-@pytest.fixture
-def graph():
-    g = Graph()
-    yield g
-    g.close()
 
 
 def test_a_stopped_reader_does_not_block_or_drop_another_clients_answers(graph, tmp_path):
