@@ -4,13 +4,14 @@ Two criteria, each a score where higher is better:
 
 - ``fqe``: Fitted Q Evaluation (Le et al. 2019, as d3rlpy's ``DiscreteFQE``): a small MLP
   Q-network fitted to ``r + gamma * Q_target(s', pi(s'))`` on the held-out transitions, the
-  target network refreshed every ``steps_per_iteration`` updates; the score is the
-  estimated value of the policy at the held-out episodes' first states,
-  mean ``Q(s0, pi(s0))`` (d3rlpy's initial-state value estimation). The criterion evaluates
-  at a discount whose horizon covers the task's episodes (``evaluation_discount``:
-  ``1 - 1 / (2 * max_episode_steps)``, 0.9975 on CartPole-v0), not at the learner's 0.99:
-  with a horizon of 100 steps every policy that survives more than about 100 steps of a
-  200-step episode gets nearly the same value (``scripts/fqe_horizon.py``).
+  target network refreshed every ``steps_per_iteration`` updates, at the learner's discount
+  (``FQEConfig.discount`` to change it). The score is the mean estimated value
+  ``Q(s, pi(s))`` over every held-out state (``FQEConfig.states="all"``), not only at the
+  episodes' first states (d3rlpy's initial-state value, ``states="initial"``): CartPole's
+  first states are nearly one point, where one fitted network's error decides the ranking.
+  Measured on a study's 600 CartPole-v0 candidates (``scripts/fqe_horizon.py``,
+  ``docs/results/fqe_horizon.csv``): Spearman with the validation return 0.59 against 0.36,
+  and a longer evaluation horizon (``horizon_discount``) ranked worse at either states.
 - ``td``: minus the mean Huber TD error of the policy's own Q-values on the held-out
   transitions (target ``r + gamma * Q(s', argmax_a Q(s', a))``, as the learners bootstrap);
   cheap, one pass of the Q-function, deterministic. The conservative gap
@@ -35,6 +36,7 @@ from cq2l_ros.optim import Adam
 from cq2l_ros.qfunctions import MLPQ
 
 CRITERIA = ("fqe", "td")
+FQE_STATES = ("all", "initial")
 
 #: Q-values of a batch of observations ``(B, D) -> (B, A)``.
 QValues = Callable[[np.ndarray], np.ndarray]
@@ -50,10 +52,16 @@ class FQEConfig:
     batch_size: int = 256
     learning_rate: float = 1e-3
     seed: int = 0
-    #: The discount FQE evaluates at, when given; ``None``: the discount passed in, which the
-    #: criteria (``score``, ``select_checkpoint(s)``, ``DeploymentGate``) derive from the task's
-    #: episode length by ``evaluation_discount``.
+    #: The discount FQE evaluates at, when given (e.g. ``horizon_discount(max_episode_steps)``);
+    #: ``None``: the discount passed in, the learner's.
     discount: float | None = None
+    #: What the criteria score: ``"all"``, the mean of ``Q(s, pi(s))`` over every held-out
+    #: state, or ``"initial"``, over the episodes' first states only (``FQEResult.value``).
+    states: str = "all"
+
+    def __post_init__(self) -> None:
+        if self.states not in FQE_STATES:
+            raise ValueError(f"FQE states must be one of {', '.join(FQE_STATES)}, got {self.states!r}")
 
 
 @dataclass
@@ -62,34 +70,26 @@ class FQEResult:
 
     value: float  # mean Q(s0, pi(s0)) over the episodes' first states
     td_loss: float  # mean squared error of the last iteration, in the data's reward units
-    all_states_value: float = float("nan")  # mean Q(s, pi(s)) over every held-out state (a diagnostic)
+    all_states_value: float = float("nan")  # mean Q(s, pi(s)) over every held-out state
+
+    def criterion(self, config: FQEConfig | None = None) -> float:
+        """The score the FQE criterion takes from this result: per ``config.states``."""
+        return self.value if (config or FQEConfig()).states == "initial" else self.all_states_value
 
 
 def _episode_starts(data: Transitions) -> np.ndarray:
     return data.obs[[start for start, _ in data.episode_bounds()]]
 
 
-def evaluation_discount(gamma: float, max_episode_steps: int | None = None, data: Transitions | None = None,
-                        config: FQEConfig | None = None) -> float:
-    """The discount the FQE criterion evaluates a policy at: ``config.discount`` when given,
-    else ``1 - 1 / (2 T)`` (an effective horizon of twice the episode length ``T``), never
-    below the learner's ``gamma``. ``T`` is the task's ``max_episode_steps`` where known, else
-    the longest episode of ``data`` (the time limit, if any held-out episode reached it);
-    with neither, ``gamma``.
+def horizon_discount(max_episode_steps: int) -> float:
+    """A discount whose effective horizon ``1 / (1 - d)`` is twice the episode length:
+    ``1 - 1 / (2 max_episode_steps)`` (0.9975 on CartPole-v0), for ``FQEConfig(discount=...)``.
+    Not the default: on CartPole-v0 it ranked candidates worse than the learner's 0.99
+    (``scripts/fqe_horizon.py``).
     """
-    if config is not None and config.discount is not None:
-        return float(config.discount)
-    horizon = max_episode_steps
-    if horizon is None and data is not None and len(data):
-        horizon = max(stop - start for start, stop in data.episode_bounds())
-    if not horizon:
-        return float(gamma)
-    return max(float(gamma), 1.0 - 1.0 / (2.0 * horizon))
-
-
-def _task_horizon(checkpoint: object) -> int | None:
-    """The episode length of a checkpoint's task, if it names one."""
-    return getattr(getattr(checkpoint, "task", None), "max_episode_steps", None)
+    if max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+    return 1.0 - 1.0 / (2.0 * max_episode_steps)
 
 
 def fitted_q_evaluation(
@@ -302,18 +302,15 @@ def score(
     criterion: str,
     gamma: float,
     fqe: FQEConfig | None = None,
-    max_episode_steps: int | None = None,
 ) -> float:
     """The offline score of the greedy policy of ``q_values`` by ``criterion`` (higher is
-    better). ``gamma`` is the learner's discount: the TD criterion's, and FQE's floor (FQE
-    evaluates at ``evaluation_discount(gamma, max_episode_steps, data, fqe)``).
+    better); FQE's is ``FQEResult.criterion``, at ``gamma`` unless ``fqe.discount`` is given.
     """
     if criterion == "td":
         return -held_out_td(q_values, data, gamma)["td_loss"]
     if criterion == "fqe":
         n_actions = int(np.shape(q_values(data.obs[:1]))[1])
-        discount = evaluation_discount(gamma, max_episode_steps, data, fqe)
-        return fitted_q_evaluation(greedy(q_values), data, discount, fqe, n_actions).value
+        return fitted_q_evaluation(greedy(q_values), data, gamma, fqe, n_actions).criterion(fqe)
     raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
 
 
@@ -345,12 +342,11 @@ def select_checkpoint(
     fqe: FQEConfig | None = None,
 ) -> Selection:
     """Score every candidate on ``held_out`` and pick the best; a tie goes to the later one
-    (candidates are in training order, the final one last). FQE evaluates at the discount of
-    the candidate's task horizon (``evaluation_discount``).
+    (candidates are in training order, the final one last).
     """
     if not candidates:
         raise ValueError("no candidate checkpoints")
-    scores = [score(checkpoint_q_values(c), held_out, criterion, gamma, fqe, _task_horizon(c)) for c in candidates]
+    scores = [score(checkpoint_q_values(c), held_out, criterion, gamma, fqe) for c in candidates]
     best = max(range(len(scores)), key=lambda i: (scores[i], i))
     return Selection(criterion, best, scores)
 
@@ -377,9 +373,8 @@ def select_checkpoints(
     counts = {int(np.shape(q(held_out.obs[:1]))[1]) for q in q_values}
     if len(counts) != 1:  # mixed action spaces: each run alone
         return [select_checkpoint(g, held_out, criterion, gamma, fqe) for g, gamma in zip(groups, gammas)]
-    flat_gammas = [evaluation_discount(gamma, _task_horizon(c), held_out, fqe) for g, gamma in zip(groups, gammas)
-                   for c in g]
-    values = [r.value for r in fitted_q_evaluations(policies, held_out, flat_gammas, fqe, counts.pop())]
+    flat_gammas = [gamma for g, gamma in zip(groups, gammas) for _ in g]
+    values = [r.criterion(fqe) for r in fitted_q_evaluations(policies, held_out, flat_gammas, fqe, counts.pop())]
     selections, start = [], 0
     for g in groups:
         scores = values[start:start + len(g)]
@@ -419,8 +414,7 @@ class DeploymentGate:
         self._scored_version: int | None = None
 
     def _score(self, checkpoint: Checkpoint, held_out: Transitions) -> float:
-        return score(checkpoint_q_values(checkpoint), held_out, self.criterion, self.gamma, self.fqe,
-                     _task_horizon(checkpoint))
+        return score(checkpoint_q_values(checkpoint), held_out, self.criterion, self.gamma, self.fqe)
 
     def consider(self, candidate: Checkpoint, held_out: Transitions, version: int = 0) -> bool:
         """Whether ``candidate`` may be served (then it is the served model from now on). With

@@ -304,54 +304,60 @@ def moves_until(k: int):
 LONG_FQE = FQEConfig(iterations=150, steps_per_iteration=10, learning_rate=3e-3)
 
 
-def test_fqe_scores_at_a_discount_that_covers_the_task_horizon():
-    from cq2l_ros.selection import evaluation_discount
+def long_chain_value(k: int, discount: float, states: np.ndarray) -> np.ndarray:
+    """The true value of ``moves_until(k)`` at each of ``states``: ``k - s`` more rewards."""
+    return (1 - discount ** np.maximum(k - states, 0)) / (1 - discount)
 
-    assert evaluation_discount(0.99, 200) == pytest.approx(1 - 1 / 400)  # CartPole-v0
-    assert evaluation_discount(0.99, 500) == pytest.approx(1 - 1 / 1000)  # Acrobot-v1
-    assert evaluation_discount(0.99, 20) == 0.99  # short tasks: never shorter than the learner's
-    data = chain_mdp(40)
-    longest = max(b - a for a, b in data.episode_bounds())
-    assert evaluation_discount(0.9, None, data) == pytest.approx(max(0.9, 1 - 1 / (2 * longest)))
-    assert evaluation_discount(0.9, None) == 0.9  # nothing known: the learner's
-    assert evaluation_discount(0.9, 200, config=FQEConfig(discount=0.95)) == 0.95  # given: it wins
+
+def test_horizon_discount_and_the_fqe_config():
+    from cq2l_ros.selection import horizon_discount
+
+    assert horizon_discount(200) == pytest.approx(1 - 1 / 400)  # CartPole-v0
+    assert horizon_discount(500) == pytest.approx(1 - 1 / 1000)  # Acrobot-v1
+    with pytest.raises(ValueError):
+        horizon_discount(0)
+    with pytest.raises(ValueError, match="states"):
+        FQEConfig(states="final")
 
 
 @pytest.mark.parametrize("k", [LONG_STATES // 2, LONG_STATES, 0])
 def test_fqe_recovers_the_true_value_over_a_long_horizon(k):
-    from cq2l_ros.selection import evaluation_discount
+    from cq2l_ros.selection import horizon_discount
 
     data = long_chain()
-    discount = evaluation_discount(0.9, LONG_STATES)  # 1 - 1 / 120: well beyond 1 / (1 - 0.9)
-    true_value = (1 - discount**k) / (1 - discount)
-    estimate = score(moves_until(k), data, "fqe", 0.9, LONG_FQE, max_episode_steps=LONG_STATES)
-    assert estimate == pytest.approx(true_value, abs=0.05 * 1 / (1 - discount))
-    assert estimate == fitted_q_evaluation(
-        lambda obs: np.argmax(moves_until(k)(obs), axis=1), data, discount, LONG_FQE, n_actions=2).value
+    discount = horizon_discount(LONG_STATES)  # 1 - 1 / 80: well beyond 1 / (1 - 0.9)
+    result = fitted_q_evaluation(lambda obs: np.argmax(moves_until(k)(obs), axis=1), data, discount, LONG_FQE,
+                                 n_actions=2)
+    tolerance = 0.05 * 1 / (1 - discount)  # 5% of the value range
+    assert result.value == pytest.approx(long_chain_value(k, discount, np.array([0]))[0], abs=tolerance)
+    every_state = long_chain_value(k, discount, np.argmax(data.obs, axis=1))
+    assert result.all_states_value == pytest.approx(every_state.mean(), abs=tolerance)
+    # The criterion: every held-out state by default, the first states on request; a given
+    # discount wins over the learner's.
+    at_discount = FQEConfig(iterations=150, steps_per_iteration=10, learning_rate=3e-3, discount=discount)
+    assert score(moves_until(k), data, "fqe", 0.9, at_discount) == result.all_states_value
+    initial = FQEConfig(iterations=150, steps_per_iteration=10, learning_rate=3e-3, discount=discount,
+                        states="initial")
+    assert score(moves_until(k), data, "fqe", 0.9, initial) == result.value
 
 
-class TaskCheckpoint(FakeCheckpoint):
-    """A FakeCheckpoint whose task has an episode length."""
-
-    def __init__(self, q, max_episode_steps):
-        super().__init__(q)
-        self.task = type("Task", (), {"max_episode_steps": max_episode_steps})()
-
-
-def test_selection_and_the_gate_score_fqe_at_the_candidates_task_horizon(monkeypatch):
+def test_selection_and_the_gate_score_fqe_over_every_held_out_state(monkeypatch):
     from cq2l_ros import selection
-    from cq2l_ros.selection import DeploymentGate, select_checkpoints
+    from cq2l_ros.selection import DeploymentGate, fitted_q_evaluations, select_checkpoints
 
     monkeypatch.setattr(selection, "checkpoint_q_values", lambda c: c.q)
     data = long_chain(10)
     config = FQEConfig(iterations=10)
-    candidates = [TaskCheckpoint(moves_until(k), LONG_STATES) for k in (10, 40)]
-    expected = [score(c.q, data, "fqe", 0.9, config, max_episode_steps=LONG_STATES) for c in candidates]
-    at_learners = [score(c.q, data, "fqe", 0.9, FQEConfig(iterations=10, discount=0.9)) for c in candidates]
-    assert all(a < e for a, e in zip(at_learners, expected))  # the longer horizon counts more steps
+    candidates = [FakeCheckpoint(moves_until(k)) for k in (10, 40)]
+    alone = [fitted_q_evaluation(lambda obs, c=c: np.argmax(c.q(obs), axis=1), data, 0.9, config, 2)
+             for c in candidates]
+    expected = [r.all_states_value for r in alone]
     assert select_checkpoint(candidates, data, "fqe", 0.9, config).scores == expected
     stacked = select_checkpoints([candidates], data, "fqe", [0.9], config)[0].scores
     np.testing.assert_allclose(stacked, expected, rtol=0, atol=1e-10)
+    together = fitted_q_evaluations([lambda obs, c=c: np.argmax(c.q(obs), axis=1) for c in candidates], data,
+                                    [0.9, 0.9], config)
+    np.testing.assert_allclose([r.value for r in together], [r.value for r in alone], rtol=0, atol=1e-10)
     gate = DeploymentGate("fqe", 0.9, fqe=config)
     assert gate.consider(candidates[0], data)
     assert gate.served_score == expected[0]
