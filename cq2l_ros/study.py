@@ -490,7 +490,7 @@ def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], tra
     path did not), write ``run.json`` (with the run's wall time and its update time) and return it.
     """
     from cq2l_ros.envs import env_spec
-    from cq2l_ros.selection import held_out_td, score
+    from cq2l_ros.selection import FQEConfig, held_out_td, score
 
     started = time.perf_counter()
     _, held_out = _split_data(run.bag, run.env_id)
@@ -502,6 +502,7 @@ def score_run(run: RunSpec, workdir: Path, candidates: list[dict[str, Any]], tra
         cand["td"], cand["conservative_gap"] = -td["td_loss"], td["conservative_gap"]
         if "fqe" not in cand:
             cand["fqe"] = score(q_values, held_out, "fqe", gamma)
+        cand.setdefault("fqe_states", FQEConfig().states)  # what this process's FQE scores
     record = {"part": run.part, "env_id": run.env_id, "dataset": run.dataset, "learner": run.learner,
               "config": config_label(run.config), "seed": run.seed, "steps": run.steps, "folder": run.folder,
               "candidates": candidates, "wall_seconds": round(train_seconds + time.perf_counter() - started, 2),
@@ -527,6 +528,35 @@ def tune_group(runs: Sequence[RunSpec], workdir: Path) -> list[dict[str, Any]]:
     return [score_run(run, workdir, _cq2l_candidates(workdir / run.folder), share,
                       float(outcomes[run.folder]["summary"].get("train_seconds", float("nan"))))  # its share
             for run in runs]
+
+
+def refresh_fqe(records: Sequence[dict], workdir: Path, bag: str, env_id: str,
+                log: Callable[[str], None] = print, chunk: int = 50) -> list[dict]:
+    """Re-score, with today's FQE criterion, every candidate whose recorded FQE score was
+    computed another way (``fqe_states`` missing or different), and rewrite those ``run.json``
+    files; the training is kept. So a change of the criterion (as from first states to every
+    held-out state) reaches finished parts without retraining. Reads held-out data only.
+    """
+    from cq2l_ros.envs import env_spec
+    from cq2l_ros.selection import FQEConfig, fitted_q_evaluations, greedy
+
+    config = FQEConfig()
+    stale = [r for r in records if any(c.get("fqe_states") != config.states for c in r["candidates"])]
+    if not stale:
+        return list(records)
+    candidates = [c for r in stale for c in r["candidates"]]
+    log(f"  FQE: re-scoring {len(candidates)} candidates of {len(stale)} runs ({config.states} held-out states)")
+    _, held_out = _split_data(bag, env_id)
+    n_actions = env_spec(env_id).n_actions
+    for start in range(0, len(candidates), chunk):
+        part = candidates[start:start + chunk]
+        policies = [greedy(candidate_q_values(c["path"], n_actions)) for c in part]
+        results = fitted_q_evaluations(policies, held_out, [0.99] * len(part), config, n_actions)
+        for cand, result in zip(part, results):
+            cand["fqe"], cand["fqe_states"] = float(result.criterion(config)), config.states
+    for record in stale:
+        write_atomic(workdir / record["folder"] / "run.json", json.dumps(record, indent=2) + "\n")
+    return list(records)
 
 
 def _stack_groups(runs: Sequence[RunSpec], jobs: int) -> tuple[list[list[RunSpec]], list[RunSpec]]:
@@ -679,7 +709,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
         log(f"  skipping learner {name}: {reason}")
     bag = str(part.dataset.path(datasets or workdir / "datasets"))
     runs = part_runs(plan, part, bag, skip)
-    records = tune(runs, workdir, jobs, log, vectorise)
+    records = refresh_fqe(tune(runs, workdir, jobs, log, vectorise), workdir, bag, part.env.env_id, log)
     configs = {lp.name: [config_label(c) for c in lp.configs] for lp in plan.learners}
     choices = choose(records, configs)
     write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode

@@ -174,3 +174,27 @@ def _load(path: Path):
     import d3rlpy
 
     return d3rlpy.load_learnable(str(path), device="cpu:0")
+
+
+def test_refresh_fqe_rescores_only_candidates_scored_another_way(tuned, tmp_path: Path, monkeypatch) -> None:
+    import shutil
+
+    plan, work, records, _, _ = tuned
+    monkeypatch.setattr(selection, "FQEConfig", partial(selection.FQEConfig, iterations=10))
+    copy = tmp_path / "work"
+    shutil.copytree(work, copy)
+    old = json.loads(json.dumps(records))
+    for cand in old[0]["candidates"]:  # as a run scored by the first-state criterion recorded it
+        cand["fqe"] = -1.0
+        del cand["fqe_states"]
+    (copy / old[0]["folder"] / "run.json").write_text(json.dumps(old[0]))
+    untouched = {r["folder"]: (copy / r["folder"] / "run.json").stat().st_mtime_ns for r in old[1:]}
+    bag = plan.parts()[0].dataset.bag
+    refreshed = study.refresh_fqe(old, copy, bag, "CartPole-v0", log=lambda _m: None)
+    _, held_out = study._split_data(bag, "CartPole-v0")
+    for cand in refreshed[0]["candidates"]:
+        expected = selection.score(study.candidate_q_values(cand["path"], 2), held_out, "fqe", 0.99)
+        assert cand["fqe_states"] == "all" and abs(cand["fqe"] - expected) < 1e-9
+    assert json.loads((copy / old[0]["folder"] / "run.json").read_text())["candidates"] == refreshed[0]["candidates"]
+    assert {r["folder"]: (copy / r["folder"] / "run.json").stat().st_mtime_ns for r in old[1:]} == untouched
+    assert refreshed[1:] == records[1:]
