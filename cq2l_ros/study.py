@@ -329,32 +329,16 @@ def part_runs(plan: StudyPlan, part: Part, bag: str, skip: Iterable[str] = ()) -
 def evaluate_batched(q_values: Callable, env_id: str, split: str, run_seed: int, episodes: int) -> list[float]:
     """Greedy returns of ``episodes`` episodes of ``split`` for ``run_seed``
     (``protocol.episode_seeds``, as ``evaluation.evaluate_policy``), every live episode's
-    action from one batched call of ``q_values`` ``(B, D) -> (B, A)``.
+    action from one batched call of ``q_values`` ``(B, D) -> (B, A)`` (``evaluation.evaluate_policies``).
     """
     import numpy as np
 
-    from cq2l_ros.evaluation import make_env
+    from cq2l_ros.evaluation import evaluate_policies
 
-    seeds = protocol.episode_seeds(split, run_seed, episodes)
-    envs = [make_env(env_id) for _ in seeds]
-    try:
-        obs = [np.asarray(env.reset(seed=s)[0], dtype=float) for env, s in zip(envs, seeds)]
-        returns = [0.0] * len(envs)
-        live = list(range(len(envs)))
-        while live:
-            actions = np.argmax(np.asarray(q_values(np.stack([obs[i] for i in live])), dtype=float), axis=1)
-            still = []
-            for i, action in zip(live, actions):
-                o, reward, terminated, truncated, _ = envs[i].step(int(action))
-                returns[i] += float(reward)
-                obs[i] = np.asarray(o, dtype=float)
-                if not (terminated or truncated):
-                    still.append(i)
-            live = still
-    finally:
-        for env in envs:
-            env.close()
-    return returns
+    def act(_owners: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        return np.argmax(np.asarray(q_values(obs), dtype=float), axis=1)
+
+    return list(evaluate_policies(act, env_id, [run_seed], episodes, split)[0].returns)
 
 
 def candidate_q_values(path: str, n_actions: int) -> Callable:

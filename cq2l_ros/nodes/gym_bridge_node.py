@@ -263,14 +263,7 @@ class GymBridgeNode(Node):
             row = np.concatenate([self.obs, [action, reward], next_obs, [terminated, truncated]])
             self.transitions_pub.publish(serialize_float32_multiarray_cdr(row[None]))
         self.obs = np.asarray(next_obs, dtype=np.float64)
-        if terminated or truncated:
-            self.returns.append(self.episode_return)
-            self.return_pub.publish(Float32(data=self.episode_return))
-            self.get_logger().info(f"episode {self.episode + 1}/{self.episodes}: return {self.episode_return:.1f}")
-            self.episode += 1
-            if self.episode >= self.episodes:
-                self.finish()
-                return
+        if (terminated or truncated) and self._end_episode():
             self._reset()
 
     def _random_step(self) -> None:
@@ -441,16 +434,23 @@ class GymBridgeNode(Node):
         self.episode_return += float(reward)
         self._publish_joints()
         if terminated or truncated:
-            self.returns.append(self.episode_return)
             self.stale_per_episode.append(self.episode_stale)
             self.episode_stale = 0
-            self.return_pub.publish(Float32(data=self.episode_return))
-            self.get_logger().info(f"episode {self.episode + 1}/{self.episodes}: return {self.episode_return:.1f}")
-            self.episode += 1
-            if self.episode >= self.episodes:
-                self.finish()
-                return
-            self.resetting = "reset"
+            if self._end_episode():
+                self.resetting = "reset"
+
+    def _end_episode(self) -> bool:
+        """Record, publish and log the return of the episode just ended; finish after the last
+        one. Whether another episode follows (both interfaces then reset, each its own way).
+        """
+        self.returns.append(self.episode_return)
+        self.return_pub.publish(Float32(data=self.episode_return))
+        self.get_logger().info(f"episode {self.episode + 1}/{self.episodes}: return {self.episode_return:.1f}")
+        self.episode += 1
+        if self.episode >= self.episodes:
+            self.finish()
+            return False
+        return True
 
     # ---- summary -------------------------------------------------------------------------
 
