@@ -1117,6 +1117,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--part", action="append", default=[], metavar="NAME",
                    help="run only this part (e.g. cartpole/dqn-s1/quantum) or every part under a prefix "
                    "(cartpole/dqn-s1, cartpole); repeatable (default: every part, one after another)")
+    p.add_argument("--learners", metavar="A,B", help="run only these learners of each part (comma-separated, e.g. "
+                   "cq2l); a later run without it adds the others to the same part")
     p.add_argument("--list", action="store_true", help="list the parts and their run counts, then exit")
     p.add_argument("--estimate", action="store_true", help="measure a short run of each learner and print the "
                    "estimated wall time of each part, then exit")
@@ -1157,6 +1159,15 @@ def select_parts(plan: StudyPlan, names: Sequence[str]) -> list[Part]:
     return chosen
 
 
+def only_learners(plan: StudyPlan, names: Sequence[str]) -> StudyPlan:
+    """``plan`` with only the learners named (``ValueError`` naming an unknown one)."""
+    known = [lp.name for lp in plan.learners]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown learner {unknown[0]!r}; learners: {', '.join(known)}")
+    return replace(plan, learners=tuple(lp for lp in plan.learners if lp.name in names))
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     """``cq2l reproduce``: run the study's parts and write the results."""
     from cq2l_ros.threads import limit_threads
@@ -1174,6 +1185,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     out = Path(args.out or (workdir / "results" if args.quick else "docs/results"))
     try:
         plan = quick_plan(args.bag) if args.quick else default_plan()
+        if args.learners:
+            plan = only_learners(plan, args.learners.split(","))
         parts = select_parts(plan, args.part)
     except (ImportError, ValueError) as err:
         return _bad(str(err))

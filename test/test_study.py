@@ -153,6 +153,20 @@ def test_select_parts_by_environment_or_name() -> None:
         study.select_parts(plan, ["acrobot"])
 
 
+def test_only_learners_restricts_a_part_to_the_learners_named(capsys) -> None:
+    plan = study.default_plan(["CartPole-v0"])
+    part = study.select_parts(plan, ["cartpole/dqn-s1/quantum"])[0]
+    only = study.only_learners(plan, ["cq2l"])
+    runs = study.part_runs(only, part, "bag")
+    assert {r.learner for r in runs} == {"cq2l"} and len(runs) == len(study.ALPHAS) * len(study.SEEDS)
+    assert {r.folder for r in runs} <= {r.folder for r in study.part_runs(plan, part, "bag")}  # the same runs
+    with pytest.raises(ValueError, match="unknown learner 'cq3l'"):
+        study.only_learners(plan, ["cq3l"])
+    assert study.main(["--list", "--part", "cartpole/dqn-s1/quantum", "--learners", "cq2l"]) == 0
+    assert capsys.readouterr().out.strip() == "cartpole/dqn-s1/quantum: 30 runs of 30000 updates"
+    assert study.main(["--list", "--learners", "nope"]) == 2
+
+
 def test_d3rlpy_peer_trains_on_the_bag_and_saves_candidates(tmp_path: Path) -> None:
     pytest.importorskip("d3rlpy", reason="d3rlpy is not installed (an optional peer: pip install -r requirements-d3rlpy.txt)")
     from cq2l_ros.data.minari_io import read_datasets
