@@ -90,6 +90,23 @@ class LearnerPlan:
     kind: str = "cq2l"  # "cq2l": cq2l train --learner NAME; "d3rlpy": peers.d3rlpy_cql
     group: str = "quantum"  # the part it runs in (parts stay within two hours)
 
+    def grid(self, base_flags: Sequence[str] = ()) -> tuple[Config, ...]:
+        """The configurations on an environment whose ``config/*.yaml`` gives ``base_flags``, its
+        default first: an α grid starts with the environment's α (Acrobot's and MountainCar's
+        4.0), and an entry repeating the environment's own input setting (Acrobot's arctan
+        encoding, MountainCar's λ from data) is swapped for the other value, so no two
+        configurations train the same thing. Without ``base_flags`` (CartPole) the grid as written.
+        """
+        base = dict(zip(base_flags[::2], base_flags[1::2]))
+        configs = [tuple((flag, _OTHER_VALUE[flag][value]) if base.get(flag) == value and flag in _OTHER_VALUE
+                         else (flag, value) for flag, value in config) for config in self.configs]
+        own = [c for c in configs if c and all(base.get(flag) == value for flag, value in c)]
+        return tuple(own + [c for c in configs if c not in own])
+
+
+#: The other value of each two-valued input setting of the grids.
+_OTHER_VALUE = {"--encoding": {"linear": "arctan", "arctan": "linear"}, "--lambda-init": {"one": "data", "data": "one"}}
+
 
 ALPHAS = ("0.25", "1.0", "4.0")
 _ALPHA_GRID = tuple((("--alpha", a),) for a in ALPHAS)
@@ -319,7 +336,8 @@ def part_runs(plan: StudyPlan, part: Part, bag: str, skip: Iterable[str] = ()) -
     return [
         RunSpec(part.data_name, part.env.env_id, part.dataset.name, bag, lp.name, lp.kind, config, seed, steps,
                 part.env.base_flags, eval_every, plan.eval_episodes, candidate_every, plan.candidates)
-        for lp in part.learners(plan) if lp.name not in skipped for config in lp.configs for seed in plan.seeds
+        for lp in part.learners(plan) if lp.name not in skipped for config in lp.grid(part.env.base_flags)
+        for seed in plan.seeds
     ]
 
 
@@ -387,12 +405,24 @@ def _read_curve(path: Path) -> dict[int, float]:
     return {int(step): float(value) for step, value in zip(curve["step"], curve["mean_return"])}
 
 
+def learner_base_flags(learner: str, base_flags: Sequence[str]) -> list[str]:
+    """The environment's ``config/*.yaml`` flags a learner trains with: all but the settings its
+    preset fixes (CQ2L/C, VQ-DQN and BC keep α = 0 where the environment's CQ2L uses 4.0).
+    """
+    from cq2l_ros.learners import PRESETS
+
+    fixed = {f"--{name.replace('_', '-')}" for name in PRESETS.get(learner, {})}
+    pairs = zip(base_flags[::2], base_flags[1::2])
+    return [part for flag, value in pairs if flag not in fixed for part in (flag, value)]
+
+
 def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
     """``(common, own)``: the ``cq2l train`` flags a run shares with its part (environment,
     length, evaluations, candidates, ``--select fqe``) and its own (learner, seed, configuration,
     which come later and so win over the environment's flags).
     """
-    common = ["--env", run.env_id, *run.base_flags, "--steps", str(run.steps), "--eval-every", str(run.eval_every),
+    common = ["--env", run.env_id, *learner_base_flags(run.learner, run.base_flags), "--steps", str(run.steps),
+              "--eval-every", str(run.eval_every),
               "--eval-episodes", str(run.eval_episodes), "--checkpoint-every", str(run.candidate_every),
               "--candidates", str(run.candidates), "--select", "fqe"]
     return common, {"--learner": run.learner, "--seed": str(run.seed), **dict(run.config)}
@@ -694,7 +724,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     bag = str(part.dataset.path(datasets or workdir / "datasets"))
     runs = part_runs(plan, part, bag, skip)
     records = refresh_fqe(tune(runs, workdir, jobs, log, vectorise), workdir, bag, part.env.env_id, log)
-    configs = {lp.name: [config_label(c) for c in lp.configs] for lp in plan.learners}
+    configs = {lp.name: [config_label(c) for c in lp.grid(part.env.base_flags)] for lp in plan.learners}
     choices = choose(records, configs)
     write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode
     tested = test_returns(records, part.env.env_id, plan.test_episodes, folder / "test_returns.json", jobs, log)
@@ -1060,7 +1090,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
                 for steps in probe_steps:
                     probe_plan = replace(plan, seeds=(0,), eval_points=1, candidates=1, eval_episodes=1)
                     run = next(r for r in part_runs(probe_plan, Part(replace(env, steps=steps), probe), bag)
-                               if r.learner == lp.name and r.config == lp.configs[0])
+                               if r.learner == lp.name and r.config == lp.grid(env.base_flags)[0])
                     t0 = time.perf_counter()
                     record = tune_run(run, Path(tmp) / str(steps))
                     seconds.append(time.perf_counter() - t0)

@@ -167,6 +167,24 @@ def test_only_learners_restricts_a_part_to_the_learners_named(capsys) -> None:
     assert study.main(["--list", "--learners", "nope"]) == 2
 
 
+def test_environment_settings_make_each_learners_default_and_never_undo_a_preset() -> None:
+    plan = study.default_plan(["Acrobot-v1"])  # config/acrobot.yaml: alpha 4.0, arctan encoding
+    part = study.select_parts(plan, ["acrobot/dqn-s1/quantum"])[0]
+    runs = study.part_runs(plan, part, "bag")
+    by = {(r.learner, study.config_label(r.config)) for r in runs}
+    grids = {lp.name: [study.config_label(c) for c in lp.grid(part.env.base_flags)] for lp in study.LEARNERS}
+    assert grids["cq2l"][0] == "alpha-4.0" and sorted(grids["cq2l"]) == sorted(f"alpha-{a}" for a in study.ALPHAS)
+    assert grids["cq2l_c"] == ["base", "encoding-linear", "lambda-init-data"]  # base is already arctan
+    assert ("cq2l_c", "encoding-arctan") not in by
+    flags = {r.learner: study.train_flags(r) for r in runs}
+    common, own = flags["cq2l_c"]
+    assert "--alpha" not in common and common[common.index("--encoding") + 1] == "arctan"  # CQ2L/C stays alpha 0
+    cq2l_common = flags["cq2l"][0]
+    assert cq2l_common[cq2l_common.index("--alpha") + 1] == "4.0"
+    cartpole = study.default_plan(["CartPole-v0"]).envs[0]
+    assert all(lp.grid(cartpole.base_flags) == lp.configs for lp in study.LEARNERS)  # finished parts keep their runs
+
+
 def test_d3rlpy_peer_trains_on_the_bag_and_saves_candidates(tmp_path: Path) -> None:
     pytest.importorskip("d3rlpy", reason="d3rlpy is not installed (an optional peer: pip install -r requirements-d3rlpy.txt)")
     from cq2l_ros.data.minari_io import read_datasets
