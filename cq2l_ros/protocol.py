@@ -139,6 +139,23 @@ def fraction_reaching(returns: np.ndarray, threshold: float) -> float:
     return float(np.mean(returns >= threshold))
 
 
+#: The study's goals (test episodes, IQM over 10 training seeds, on every non-random dataset):
+#: per environment ``(IQM at least, every seed's return at least, share of seeds that must)``.
+GOALS = {"CartPole-v0": (195.0, 190.0, 0.9), "Acrobot-v1": (-90.0, None, 0.0), "MountainCar-v0": (-125.0, None, 0.0)}
+
+
+def goal_check(returns: np.ndarray, iqm: float, env_id: str) -> tuple[float | None, bool | None]:
+    """``(share of seeds at the per-seed goal, whether the goal is met)`` of one rule's seeds
+    (their mean test returns) with IQM ``iqm``; ``(None, None)`` for an environment without a goal.
+    A goal without a per-seed part (Acrobot, MountainCar) counts the seeds at the IQM goal.
+    """
+    if env_id not in GOALS:
+        return None, None
+    goal_iqm, per_seed, share = GOALS[env_id]
+    at_goal = fraction_reaching(returns, goal_iqm if per_seed is None else per_seed)
+    return at_goal, bool(iqm >= goal_iqm and at_goal >= share)
+
+
 def fraction_solved(returns: np.ndarray, env_id: str) -> float:
     """Share of runs reaching the task's ``solved_return`` (``envs.ENVS``)."""
     from cq2l_ros.envs import env_spec

@@ -780,7 +780,7 @@ RUN_COLUMNS = ("env_id", "dataset", "learner", "config", "seed", "final_updates"
 SELECTION_COLUMNS = ("env_id", "dataset", "learner", "seed", "rule", "config", "updates", "fqe", "td",
                      "validation_return", "test_return")
 SUMMARY_COLUMNS = ("env_id", "dataset", "learner", "rule", "seeds", "iqm", "ci_low", "ci_high", "mean",
-                   "solved_fraction", "hindsight_iqm", "regret", "paper")
+                   "solved_fraction", "goal_seed_fraction", "goal_met", "hindsight_iqm", "regret", "paper")
 CRITERION_COLUMNS = ("env_id", "dataset", "learner", "config", "seed", "updates", "fqe", "td", "conservative_gap",
                      "validation_return", "test_return")
 CORRELATION_COLUMNS = ("env_id", "dataset", "learner", "criterion", "candidates", "spearman")
@@ -828,13 +828,14 @@ def collect_rows(workdir: Path, parts: Sequence[str], reps: int = BOOTSTRAP_REPS
 
 def summarise(selections: Sequence[dict], criterion: Sequence[dict], reps: int = BOOTSTRAP_REPS) -> list[dict]:
     """Per environment, dataset, learner and rule: IQM of the seeds' test returns with its 95%
-    stratified-bootstrap CI, mean, fraction of seeds solved; beside it the IQM of the best
+    stratified-bootstrap CI, mean, fraction of seeds solved, the study's goal (``protocol.GOALS``:
+    share of seeds at its per-seed part, met or not); beside it the IQM of the best
     candidate of each seed in hindsight (by test return) and the regret of the rule.
     """
     import numpy as np
     from rliable import metrics
 
-    from cq2l_ros.protocol import fraction_solved, interval_estimates
+    from cq2l_ros.protocol import fraction_solved, goal_check, interval_estimates
 
     hindsight: dict[tuple, dict[int, float]] = defaultdict(dict)
     for r in criterion:
@@ -852,8 +853,10 @@ def summarise(selections: Sequence[dict], criterion: Sequence[dict], reps: int =
         est = interval_estimates(scores, reps=reps)
         best = np.asarray(list(hindsight[(env_id, dataset, learner)].values()), dtype=float)
         best_iqm = float(metrics.aggregate_iqm(best[:, None])) if best.size else float("nan")
+        at_goal, met = goal_check(scores, est["iqm"], env_id)
         rows.append({"env_id": env_id, "dataset": dataset, "learner": learner, "rule": rule, "seeds": len(values),
                      **est, "mean": float(scores.mean()), "solved_fraction": fraction_solved(scores, env_id),
+                     "goal_seed_fraction": at_goal, "goal_met": met,
                      "hindsight_iqm": best_iqm, "regret": best_iqm - est["iqm"],
                      "paper": PAPER.get((env_id, learner)) if rule == HEADLINE_RULE else None})
     return rows
@@ -1000,6 +1003,10 @@ def _num(value: Any, digits: int = 1) -> str:
     return f"{float(value):.{digits}f}"
 
 
+def _yes_no(value: Any) -> str:
+    return "" if value in (None, "") else ("yes" if value in (True, "True", "true", 1) else "no")
+
+
 def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figures: Sequence[str]) -> str:
     """``docs/results/README.md``: every table from the CSVs beside it, every figure named."""
     lines = ["# Learning results", "",
@@ -1023,15 +1030,20 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
     summary = rows["summary"]
     for env_id, dataset in sorted({(r["env_id"], r["dataset"]) for r in summary}):
         lines += [f"## {env_id} — {dataset}", "",
-                  "| learner | fqe IQM [95% CI] | solved | td IQM | oracle IQM | default IQM | hindsight | paper |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| learner | fqe IQM [95% CI] | solved | seeds at goal | goal met | td IQM | oracle IQM | default IQM "
+                  "[95% CI] | default seeds at goal | hindsight | paper |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         by = {(r["learner"], r["rule"]): r for r in summary if (r["env_id"], r["dataset"]) == (env_id, dataset)}
         for learner in sorted({k[0] for k in by}, key=lambda n: [lp.name for lp in LEARNERS].index(n)
                               if n in [lp.name for lp in LEARNERS] else 99):
             head = by.get((learner, HEADLINE_RULE), {})
+            default = by.get((learner, "default"), {})
             cells = [f"{_num(head.get('iqm'))} [{_num(head.get('ci_low'))}, {_num(head.get('ci_high'))}]",
-                     _num(head.get("solved_fraction"), 2)]
-            cells += [_num(by.get((learner, rule), {}).get("iqm")) for rule in ("td", "oracle", "default")]
+                     _num(head.get("solved_fraction"), 2), _num(head.get("goal_seed_fraction"), 2),
+                     _yes_no(head.get("goal_met"))]
+            cells += [_num(by.get((learner, rule), {}).get("iqm")) for rule in ("td", "oracle")]
+            cells += [f"{_num(default.get('iqm'))} [{_num(default.get('ci_low'))}, {_num(default.get('ci_high'))}]",
+                      _num(default.get("goal_seed_fraction"), 2)]
             cells += [_num(head.get("hindsight_iqm")), _num(head.get("paper"))]
             lines.append(f"| {learner} | " + " | ".join(cells) + " |")
         corr = [r for r in rows["correlation"] if (r["env_id"], r["dataset"]) == (env_id, dataset)

@@ -167,3 +167,15 @@ def test_cli_evaluate_plays_the_split_it_is_asked_for(splits_read, tmp_path, cap
     assert default["split"] == VALIDATION and reported["split"] == TEST
     assert main(["evaluate", str(ckpt), "--episodes", str(MAX_EPISODES + 1), "--split", "test"]) == 2
     assert "episodes must be in" in capsys.readouterr().err
+
+
+def test_goal_check_counts_seeds_at_the_goal_and_needs_both_parts() -> None:
+    nine = np.array([200.0] * 9 + [150.0])
+    assert protocol.goal_check(nine, 200.0, "CartPole-v0") == (0.9, True)
+    eight = np.array([200.0] * 8 + [189.9, 150.0])  # IQM is high, but two seeds miss 190
+    assert protocol.goal_check(eight, 199.0, "CartPole-v0") == (0.8, False)
+    assert protocol.goal_check(nine, 194.9, "CartPole-v0") == (0.9, False)  # the IQM part
+    acrobot = np.array([-85.0, -88.0, -95.0])
+    assert protocol.goal_check(acrobot, -88.0, "Acrobot-v1") == (2 / 3, True)
+    assert protocol.goal_check(acrobot, -91.0, "Acrobot-v1")[1] is False
+    assert protocol.goal_check(nine, 1.0, "my-robot") == (None, None)
