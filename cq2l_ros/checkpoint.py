@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,12 +80,18 @@ MAX_HIDDEN_LAYERS = 8
 MAX_HIDDEN_WIDTH = 1024
 #: Trainable scalars per network (the 4-5-5-2 MLP has 67, a 256-256 MLP about 68,000).
 MAX_PARAMETERS = 100_000
-#: Networks in one checkpoint (learners write 2: A and B, or online and target).
-MAX_NETWORKS = 4
+#: Networks in one checkpoint (learners write 2: A and B, or online and target; a seed
+#: ensemble, ``ensemble``, holds every member's policy networks: 8 double-Q models).
+MAX_NETWORKS = 16
+#: Trainable scalars over all networks: four networks of ``MAX_PARAMETERS`` (the bound before
+#: ensembles), so more networks per checkpoint do not raise the memory a checkpoint may ask for.
+MAX_TOTAL_PARAMETERS = 4 * MAX_PARAMETERS
 #: Quantum checkpoints: sum over networks of (layers + 1) * 4**qubits, the entries of the
 #: per-layer N x N operators the simulator builds; served, each costs about 64 bytes of peak
 #: memory (8 qubits, 5 layers, 2 networks: 786,432 entries, 49 MB; the largest accepted,
-#: 8 qubits, 15 layers, 2 networks: 133 MB).
+#: 8 qubits, 15 layers, 2 networks: 133 MB). Ensembles of the paper's circuits fit with room
+#: to spare (16 networks of Acrobot's 6 qubits, 5 layers: 393,216 entries); one of 16
+#: eight-qubit networks does not.
 MAX_CIRCUIT_ENTRIES = 2**21
 #: Dimensions of one array.
 MAX_ARRAY_DIMS = 32
@@ -102,7 +109,7 @@ OVERHEAD_BYTES = 1024 * 1024
 #: Largest checkpoint text (file or message): the largest model these limits allow, with its
 #: training state (each parameter and Adam's two moments of it), every value at full length;
 #: 31,048,576 bytes.
-MAX_BYTES = MAX_NETWORKS * MAX_PARAMETERS * 3 * NUMBER_CHARS + OVERHEAD_BYTES
+MAX_BYTES = MAX_TOTAL_PARAMETERS * 3 * NUMBER_CHARS + OVERHEAD_BYTES
 
 
 class CheckpointError(ValueError):
@@ -254,15 +261,9 @@ class Checkpoint:
             raise CheckpointError(f"{source}: 'architecture' must be an object")
         shapes = architecture_shapes(arch, source)
         encoded = obj["networks"]
-        if not isinstance(encoded, dict) or not 1 <= len(encoded) <= MAX_NETWORKS:
+        if not isinstance(encoded, dict):
             raise CheckpointError(f"{source}: 'networks' must be an object of 1..{MAX_NETWORKS} networks")
-        if arch["kind"] == "quantum":
-            entries = len(encoded) * (arch["n_layers"] + 1) * 4 ** arch["n_qubits"]
-            if entries > MAX_CIRCUIT_ENTRIES:
-                raise CheckpointError(
-                    f"{source}: {len(encoded)} circuits of {arch['n_qubits']} qubits and {arch['n_layers']} layers "
-                    f"need {entries} operator entries, more than {MAX_CIRCUIT_ENTRIES}"
-                )
+        check_model_size(arch, shapes, len(encoded), source)
         for name, params in encoded.items():
             _check_network(name, params, shapes, source)
         policy = obj["policy"]
@@ -475,6 +476,27 @@ def architecture_shapes(arch: dict[str, Any], source: str = "checkpoint") -> dic
     return shapes
 
 
+def check_model_size(arch: dict[str, Any], shapes: dict[str, tuple[int, ...]], n_networks: int,
+                     source: str = "checkpoint") -> None:
+    """``n_networks`` networks of a checked architecture (``shapes``: ``architecture_shapes``)
+    within the limits: the number of networks, their parameters in all and, quantum, the
+    operator entries serving them builds; ``CheckpointError`` saying which otherwise.
+    """
+    if not 1 <= n_networks <= MAX_NETWORKS:
+        raise CheckpointError(f"{source}: 'networks' must be an object of 1..{MAX_NETWORKS} networks, got {n_networks}")
+    total = n_networks * sum(math.prod(shape) for shape in shapes.values())
+    if total > MAX_TOTAL_PARAMETERS:
+        raise CheckpointError(f"{source}: {n_networks} networks carry {total} parameters in all, "
+                              f"more than {MAX_TOTAL_PARAMETERS}")
+    if arch["kind"] == "quantum":
+        entries = n_networks * (arch["n_layers"] + 1) * 4 ** arch["n_qubits"]
+        if entries > MAX_CIRCUIT_ENTRIES:
+            raise CheckpointError(
+                f"{source}: {n_networks} circuits of {arch['n_qubits']} qubits and {arch['n_layers']} layers "
+                f"need {entries} operator entries, more than {MAX_CIRCUIT_ENTRIES}"
+            )
+
+
 def _check_network(name: str, params: Any, shapes: dict[str, tuple[int, ...]], source: str) -> None:
     """Names, shapes and value counts of one encoded network, before anything is converted."""
     if not isinstance(params, dict):
@@ -492,6 +514,107 @@ def _check_network(name: str, params: Any, shapes: dict[str, tuple[int, ...]], s
             raise CheckpointError(
                 f"{source}: networks.{name}.{pname} has shape {shape}, expected {list(shapes[pname])}"
             )
+
+
+# ---- seed ensembles ---------------------------------------------------------------------
+
+#: How member ``i``'s network ``name`` is called in an ensemble (nested ensembles: ``m0.m1.A``).
+ENSEMBLE_NAME = "m{index}.{name}"
+
+
+def ensemble_checkpoint(checkpoints: Sequence[Checkpoint], sources: Sequence[str] | None = None) -> Checkpoint:
+    """One checkpoint serving the mean Q-values of several trained checkpoints of one task
+    (e.g. the K seeds of a sweep): ``GreedyPolicy`` of it averages every member's policy networks.
+
+    Member ``i``'s policy networks are kept as ``m{i}.<name>`` (its other networks, such as a
+    target network, serve nothing and are left out), in member order, and all of them form the
+    policy. With members of equal policy sizes (every learner of one kind) the ensemble's
+    Q-values are the mean over members of each member's served Q-values; a member with more
+    policy networks weighs more. An ensemble may be a member too (names nest: ``m0.m1.A``).
+
+    Every member must have the first's architecture and task; ``sources`` (one per member,
+    e.g. the file paths) name them in errors and in the metadata. The result has no training
+    state: an ensemble is served, not resumed. Its metadata is the first member's plus
+    ``"ensemble"``: per member its source, its seed and updates where its metadata gives them,
+    and its number of policy networks. ``CheckpointError`` (one line, naming the first member
+    that differs and how, or the limit exceeded) otherwise; ``ValueError`` for no members or
+    a ``sources`` of another length.
+    """
+    members = list(checkpoints)
+    if not members:
+        raise ValueError("an ensemble needs at least one member")
+    names = list(sources) if sources is not None else [None] * len(members)
+    if len(names) != len(members):
+        raise ValueError(f"{len(names)} sources for {len(members)} checkpoints")
+
+    def label(i: int) -> str:
+        return f"member {i}" + (f" ({names[i]})" if names[i] is not None else "")
+
+    first = members[0]
+    first_task = first.task.to_dict() if first.task is not None else None
+    for i, member in enumerate(members[1:], start=1):
+        difference = _first_difference(member.architecture, first.architecture)
+        if difference is not None:
+            raise CheckpointError(f"{label(i)}: architecture differs from member 0: {difference}")
+        task = member.task.to_dict() if member.task is not None else None
+        if task is None or first_task is None:
+            if task is not first_task:
+                raise CheckpointError(f"{label(i)}: task differs from member 0: "
+                                      f"{'none' if task is None else task['name']!r} vs "
+                                      f"{'none' if first_task is None else first_task['name']!r}")
+        else:
+            difference = _first_difference(task, first_task)
+            if difference is not None:
+                raise CheckpointError(f"{label(i)}: task differs from member 0: {difference}")
+    networks = {
+        ENSEMBLE_NAME.format(index=i, name=name): {k: np.array(v, dtype=float) for k, v in member.networks[name].items()}
+        for i, member in enumerate(members) for name in member.policy
+    }
+    where = f"ensemble of {len(members)} members"
+    check_model_size(first.architecture, architecture_shapes(first.architecture, where), len(networks), where)
+    described = []
+    for member, source in zip(members, names):
+        meta = member.metadata
+        entry: dict[str, Any] = {"source": source}
+        config = meta.get("learner_config")  # where a learner writes its seed
+        seed = meta.get("seed", config.get("seed") if isinstance(config, dict) else None)
+        if seed is not None:
+            entry["seed"] = seed
+        if meta.get("updates") is not None:
+            entry["updates"] = meta["updates"]
+        entry["networks"] = len(member.policy)
+        described.append(entry)
+    return Checkpoint(
+        architecture=dict(first.architecture),
+        networks=networks,
+        policy=list(networks),
+        metadata={**first.metadata, "ensemble": described},
+        training_state=None,
+        task=first.task,
+    )
+
+
+_ABSENT = object()
+
+
+def _first_difference(ours: dict[str, Any], theirs: dict[str, Any]) -> str | None:
+    """``"<key> <ours> vs <theirs>"`` for the first key whose values differ as JSON (tuples and
+    lists alike), or None if the two agree.
+    """
+    ours, theirs = json.loads(json.dumps(ours)), json.loads(json.dumps(theirs))
+    for key in list(theirs) + [k for k in ours if k not in theirs]:
+        mine, other = ours.get(key, _ABSENT), theirs.get(key, _ABSENT)
+        if mine != other:
+            return f"{key} {_shown(mine)} vs {_shown(other)}"
+    return None
+
+
+def _shown(value: Any) -> str:
+    """A value as short JSON for an error message ("absent" for a missing key)."""
+    if value is _ABSENT:
+        return "absent"
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 class GreedyPolicy:

@@ -168,6 +168,9 @@ OVERSIZED = {
     "single qubit 1e8 layers": (_message({**SINGLE, "n_layers": 10**8}), "n_layers"),
     "single qubit huge obs_dim": (_message({**SINGLE, "obs_dim": 10**7}), "obs_dim"),
     "5000 networks": (_message(MLP, {str(i): {} for i in range(5000)}), "networks"),
+    "17 networks": (_message(MLP, {str(i): {} for i in range(17)}), "networks"),
+    "mlp 5 networks of 90,000 parameters": (
+        _message({**MLP, "obs_dim": 256, "hidden": [350]}, {n: {} for n in "ABCDE"}), "parameters in all"),
 }
 
 
@@ -235,13 +238,15 @@ def test_the_largest_legitimate_checkpoint_fits():
     q = MLPQ(obs_dim, n_actions, (width,))
     assert 0.99 * module.MAX_PARAMETERS < q.num_parameters <= module.MAX_PARAMETERS
     params = {k: np.full(v.shape, 0.25) for k, v in q.params.items()}
-    names = [f"net{i}" for i in range(module.MAX_NETWORKS)]
+    # As many networks of MAX_PARAMETERS as MAX_TOTAL_PARAMETERS allows (4): the total, not
+    # MAX_NETWORKS (16, for ensembles of smaller networks), bounds the largest model.
+    names = [f"net{i}" for i in range(module.MAX_TOTAL_PARAMETERS // module.MAX_PARAMETERS)]
     state = {"optimizers": {n: {"t": 1, "m": params, "v": params} for n in names}}
     big = Checkpoint(q.architecture(), {n: params for n in names}, names, {"env_id": "x"}, state)
     text = big.to_json()
     # Every value printed at full length: the longest repr of a float64 (json.dumps of such
     # values is slow, so they are put in by replacement).
-    assert text.count("0.25") == 3 * module.MAX_NETWORKS * q.num_parameters
+    assert text.count("0.25") == 3 * len(names) * q.num_parameters
     text = text.replace("0.25", repr(-2.2250738585072014e-308))
     assert len(text) <= module.MAX_BYTES
     loaded = Checkpoint.from_json(text)
