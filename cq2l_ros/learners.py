@@ -92,7 +92,9 @@ class LearnerConfig:
     objective: str = "q_learning"  # q_learning | behavior_cloning (set by the learner preset)
     alpha: float = _setting(0.25, "conservative penalty weight (chosen by the README's sweep); 0 disables it", minimum=0.0)
     gamma: float = _setting(0.99, "discount", minimum=0.0, maximum=1.0)
-    batch_size: int = _setting(16, "transitions per update", minimum=1)
+    # 32, not the paper's 16: chosen by the protocol on validation episodes (scripts/stabilise.py,
+    # docs/results/stabilise.csv); 16 left half of CartPole's seeds short of 190 on one dataset.
+    batch_size: int = _setting(32, "transitions per update (the paper: 16)", minimum=1)
     huber_delta: float = _setting(1.0, "Huber loss threshold of the TD error", minimum=0.0)
     target_update_interval: int = _setting(100, "updates between target-network copies (only without double Q)",
                                            minimum=1)

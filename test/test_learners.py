@@ -182,7 +182,7 @@ def test_resume_past_the_end_of_the_schedule_replans_it_or_refuses():
 def test_resume_applies_and_reports_settings_or_refuses_fixed_ones():
     learner, _ = _trained(3)
     checkpoint = learner.checkpoint()
-    resumed, changes = Learner.resume(checkpoint, {"alpha": 1.0, "gamma": None, "batch_size": 16})
+    resumed, changes = Learner.resume(checkpoint, {"alpha": 1.0, "gamma": None, "batch_size": learner.config.batch_size})
     assert resumed.config.alpha == 1.0 and resumed.config.gamma == 0.99
     assert changes == ["alpha 0.25 -> 1.0"]
     same, none = Learner.resume(checkpoint, {"n_layers": 5, "seed": 5})  # the environment's depth, the same seed
