@@ -18,6 +18,7 @@ from cq2l_ros.protocol import HOLDOUT_FRACTION
 from cq2l_ros.task import preset
 
 if TYPE_CHECKING:
+    from cq2l_ros.checkpoint import Checkpoint
     from cq2l_ros.learners import LearnerConfig
 
 EXIT_BAD_INPUT = 2
@@ -619,6 +620,45 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _member_checkpoint(path_text: str) -> Checkpoint:
+    """The checkpoint a CKPT argument names: a checkpoint file, or a `cq2l train` / sweep
+    member folder (its ``checkpoint.json``, what that run serves).
+    """
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+
+    path = Path(path_text)
+    if path.is_dir():
+        path = path / "checkpoint.json"
+    try:
+        return Checkpoint.load(path)
+    except CheckpointError as err:
+        raise CliError(str(err)) from None
+
+
+def cmd_ensemble(args: argparse.Namespace) -> int:
+    """`cq2l ensemble`: one model serving the mean Q-values of several checkpoints of one task."""
+    from cq2l_ros.checkpoint import CheckpointError, ensemble_checkpoint
+
+    if len(args.checkpoints) < 2:
+        raise CliError(f"an ensemble needs at least 2 checkpoints, got {len(args.checkpoints)}")
+    members = [_member_checkpoint(path) for path in args.checkpoints]
+    try:
+        combined = ensemble_checkpoint(members, args.checkpoints)
+    except CheckpointError as err:
+        raise CliError(str(err)) from None
+    out = Path(args.out)
+    if out.is_dir():
+        raise CliError(f"--out {out} is a folder, not a file")
+    try:
+        combined.save(out)
+    except OSError as err:
+        raise CliError(f"{out}: cannot write: {err.strerror or err}") from None
+    data = {"members": len(members), "networks": len(combined.policy), "out": str(out),
+            "env_id": combined.metadata.get("env_id"), "ensemble": combined.metadata["ensemble"]}
+    _emit(args, data, f"wrote {out}: ensemble of {len(members)} members, {len(combined.policy)} policy networks")
+    return 0
+
+
 # ---- interchange: OpenQASM 3 export, Minari datasets ---------------------------------
 
 
@@ -869,6 +909,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "looked at by nothing that chooses) (default validation)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("ensemble", help="one model file serving the mean Q-values of several checkpoints of one task",
+                       description="Combine checkpoints of one task and architecture (e.g. the seeds of `cq2l sweep "
+                       "BAG --seeds 0:3`) into one checkpoint whose policy is the mean Q-values of every member's "
+                       "policy networks; policy_node and `cq2l evaluate` serve it like any checkpoint. The file has "
+                       "no training state: it is served, not resumed.")
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint JSON file, or a `cq2l train` / sweep "
+                   "member folder (its checkpoint.json); at least 2")
+    p.add_argument("--out", required=True, metavar="FILE", help="checkpoint JSON file to write (atomically)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_ensemble)
 
     p = sub.add_parser("bench", help="time the simulator and the CQ2L update (PennyLane side by side if installed)")
     p.add_argument("--envs", nargs="+", default=["CartPole-v0", "Acrobot-v1"], choices=sorted(ENVS),
