@@ -3,7 +3,15 @@
     CQ2L_THREADS=1 python scripts/stabilise.py --runs STUDY_WORKDIR/runs/cartpole/dqn-s1 \
         --runs STUDY_WORKDIR/runs/cartpole/random --episodes 50
 
-reads the study's tuning records (``run.json``) and candidate checkpoints of the given parts
+(docs/results/stabilise.csv was written by ``--runs`` of the study's CartPole ``dqn-s1`` and ``dqn-s2``
+parts, at batch 16, and ``--sweep`` of these sweeps, each as ``cq2l sweep BAG --learner cq2l --seeds 0:10
+--eval-every 1000 --eval-episodes 10 --select fqe --vectorise`` plus: CartPole ``dqn-s1``/``dqn-s2``
+``--batch-size 32,64 --steps 30000 --eval-every 1500 --checkpoint-every 6000``; Acrobot ``dqn-s1``
+``--alpha 4.0 --encoding arctan --batch-size 16,32 --steps 20000 --checkpoint-every 4000``;
+MountainCar ``energy-s1`` ``--alpha 4.0 --lambda-init data --batch-size 16,32 --steps 20000
+--checkpoint-every 4000``; with ``--learners cq2l --episodes 20 --ensemble 3``.)
+
+The script reads the study's tuning records (``run.json``) and candidate checkpoints of the given parts
 and, per learner, for its default configuration (the grid's first) and every training seed,
 builds the policy each rule below would serve, then plays it on the protocol's VALIDATION
 episodes of that seed (``--episodes`` of them). No test return is read, here or by anything
@@ -14,7 +22,8 @@ this script calls. Rules:
 - ``qavg-K``: the mean Q-values of the last K candidates (an ensemble over training time);
 - ``wavg-K``: one model whose parameters are the mean of the last K candidates' parameters;
 - ``seeds-K`` (``--ensemble K``): every set of K training seeds' final checkpoints served as one
-  policy (mean Q-values), each set on validation episodes of its own (its index as run seed).
+  policy (mean Q-values), each set on validation episodes of its own (its index as run seed). The sets share
+  seeds, so their interval is not a confidence interval over independent runs.
 
 Writes, per dataset, learner and rule, the interquartile mean of the seeds' validation returns
 with a 95% stratified-bootstrap interval (rliable), the share of seeds (or seed sets) at the study's
@@ -41,7 +50,7 @@ limit_threads()  # before numpy loads its BLAS
 import numpy as np  # noqa: E402
 
 from cq2l_ros import protocol  # noqa: E402
-from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy  # noqa: E402
+from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy, ensemble_checkpoint  # noqa: E402
 from cq2l_ros.evaluation import evaluate_policies  # noqa: E402
 
 
@@ -95,13 +104,13 @@ def config_rows(records: dict[int, dict], learner: str, config: str, episodes: i
     if ensemble > 1:  # every set of `ensemble` seeds' final checkpoints, served as one mean-Q policy
         from itertools import combinations
 
-        finals = {seed: GreedyPolicy(Checkpoint.load(max(r["candidates"], key=lambda c: c["updates"])["path"]))
+        finals = {seed: Checkpoint.load(max(r["candidates"], key=lambda c: c["updates"])["path"])
                   for seed, r in records.items()}
         for index, members in enumerate(combinations(sorted(finals), ensemble)):
-            policies = [finals[m] for m in members]
+            served = GreedyPolicy(ensemble_checkpoint([finals[m] for m in members]))  # what cq2l ensemble writes
 
-            def act_ensemble(_owners: np.ndarray, obs: np.ndarray, policies=policies) -> np.ndarray:
-                return np.argmax(np.mean([p.q_values(obs) for p in policies], axis=0), axis=1)
+            def act_ensemble(_owners: np.ndarray, obs: np.ndarray, served=served) -> np.ndarray:
+                return np.argmax(served.q_values(obs), axis=1)
 
             result = evaluate_policies(act_ensemble, env_id, [index], episodes, protocol.VALIDATION)[0]
             returns[f"seeds-{ensemble}"][index] = float(np.mean(result.returns))

@@ -20,7 +20,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 
 def test_help_for_every_command():
     for command in ("collect", "info", "train", "sweep", "evaluate", "bench", "demo", "warmup", "plot", "reproduce",
-                    "robot-transitions", "export", "import-minari", "export-minari"):
+                    "robot-transitions", "export", "import-minari", "export-minari", "ensemble"):
         result = run_cli(command, "--help")
         assert result.returncode == 0 and "usage: cq2l " + command in result.stdout
 
