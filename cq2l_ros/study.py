@@ -66,9 +66,12 @@ EVAL_POINTS = 20
 #: Bootstrap resamples of each summary CI (rliable's default).
 BOOTSTRAP_REPS = 2000
 
-#: Selection rules: the offline criteria, the oracle and no selection at all.
-RULES = ("fqe", "td", "oracle", "default")
-HEADLINE_RULE = "fqe"
+#: Selection rules: the offline criteria, the oracle and no selection at all. The headline,
+#: ``fqe_final`` (FQE picks the configuration, each run serves its final checkpoint), was chosen
+#: over ``fqe`` (FQE also picks the checkpoint) and ``default`` on validation returns of CartPole's
+#: ``dqn-s1``, ``dqn-s2`` and ``random`` parts only (README, "Learning results").
+RULES = ("fqe_final", "fqe", "td", "oracle", "default")
+HEADLINE_RULE = "fqe_final"
 
 #: The paper's reported numbers (Cheng et al., AAAI 2023), shown beside ours.
 PAPER = {("CartPole-v0", "cq2l"): 184.0, ("CartPole-v0", "vqdqn"): 40.0}
@@ -637,9 +640,10 @@ def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[s
 
 
 def choose(records: Sequence[dict], configs_in_order: dict[str, list[str]]) -> list[dict]:
-    """Per (learner, seed) and rule, the chosen candidate among every configuration's:
-    highest FQE, highest minus-TD, highest validation return (the oracle), or the first
-    configuration's final checkpoint (``default``). Ties go to the later checkpoint, then to
+    """Per (learner, seed) and rule, the chosen candidate among every configuration's: the
+    highest FQE among the configurations' final checkpoints (``fqe_final``), highest FQE,
+    highest minus-TD, highest validation return (the oracle), or the first configuration's
+    final checkpoint (``default``). Ties go to the later checkpoint, then to
     the earlier configuration. Reads nothing but the tuning records.
     """
     groups: dict[tuple[str, int], list[tuple[int, dict, dict]]] = defaultdict(list)
@@ -653,6 +657,12 @@ def choose(records: Sequence[dict], configs_in_order: dict[str, list[str]]) -> l
             if rule == "default":
                 first = [it for it in items if it[0] == 0]
                 best = max(first, key=lambda it: it[2]["updates"])
+            elif rule == "fqe_final":  # each configuration's final checkpoint, the highest FQE among them
+                finals = {}
+                for it in items:
+                    if it[0] not in finals or it[2]["updates"] > finals[it[0]][2]["updates"]:
+                        finals[it[0]] = it
+                best = max(finals.values(), key=lambda it: (_finite(it[2]["fqe"]), -it[0]))
             else:
                 key = {"fqe": "fqe", "td": "td", "oracle": "validation_return"}[rule]
                 best = max(items, key=lambda it: (_finite(it[2][key]), it[2]["updates"], -it[0]))
@@ -1016,8 +1026,9 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
              "`criterion.csv`.", "",
              f"Protocol: test returns are the mean over {manifests[0]['test_episodes'] if manifests else '?'} test "
              "episodes per training seed (`protocol.TEST`), played only after every choice was made; IQM and 95% "
-             "stratified-bootstrap CIs over training seeds (rliable). Rules: **fqe** (headline: configuration and "
-             "checkpoint chosen by fitted Q evaluation on held-out episodes of the data), **td** (held-out TD "
+             "stratified-bootstrap CIs over training seeds (rliable). Rules: **fqe_final** (headline: the "
+             "configuration chosen by fitted Q evaluation on held-out episodes of the data among every "
+             "configuration's final checkpoint), **fqe** (configuration and checkpoint both chosen by FQE), **td** (held-out TD "
              "error), **oracle** (validation episodes: not available offline, shown as a bound), **default** (the "
              "first configuration's final checkpoint). *hindsight*: IQM of each seed's best candidate by test "
              "return.", ""]
@@ -1030,9 +1041,10 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
     summary = rows["summary"]
     for env_id, dataset in sorted({(r["env_id"], r["dataset"]) for r in summary}):
         lines += [f"## {env_id} — {dataset}", "",
-                  "| learner | fqe IQM [95% CI] | solved | seeds at goal | goal met | td IQM | oracle IQM | default IQM "
+                  "| learner | fqe_final IQM [95% CI] | solved | seeds at goal | goal met | fqe IQM | td IQM | oracle IQM | "
+                  "default IQM "
                   "[95% CI] | default seeds at goal | hindsight | paper |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         by = {(r["learner"], r["rule"]): r for r in summary if (r["env_id"], r["dataset"]) == (env_id, dataset)}
         for learner in sorted({k[0] for k in by}, key=lambda n: [lp.name for lp in LEARNERS].index(n)
                               if n in [lp.name for lp in LEARNERS] else 99):
@@ -1041,7 +1053,7 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
             cells = [f"{_num(head.get('iqm'))} [{_num(head.get('ci_low'))}, {_num(head.get('ci_high'))}]",
                      _num(head.get("solved_fraction"), 2), _num(head.get("goal_seed_fraction"), 2),
                      _yes_no(head.get("goal_met"))]
-            cells += [_num(by.get((learner, rule), {}).get("iqm")) for rule in ("td", "oracle")]
+            cells += [_num(by.get((learner, rule), {}).get("iqm")) for rule in ("fqe", "td", "oracle")]
             cells += [f"{_num(default.get('iqm'))} [{_num(default.get('ci_low'))}, {_num(default.get('ci_high'))}]",
                       _num(default.get("goal_seed_fraction"), 2)]
             cells += [_num(head.get("hindsight_iqm")), _num(head.get("paper"))]
@@ -1055,7 +1067,7 @@ def results_readme(rows: dict[str, list[dict]], manifests: Sequence[dict], figur
         if curve in figures:
             lines += ["", f"![learning curves, {env_id} {dataset}]({curve})"]
         lines.append("")
-    for name, caption in (("iqm.png", "test return IQM with 95% CIs (summary.csv, rules fqe/td/oracle)"),
+    for name, caption in (("iqm.png", "test return IQM with 95% CIs (summary.csv, rules fqe_final/td/oracle)"),
                           ("ablation.png", "ablation: fqe-selected IQM per learner and dataset (summary.csv)"),
                           ("criterion_scatter.png", "offline criterion vs test return per candidate (criterion.csv)")):
         if name in figures:

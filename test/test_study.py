@@ -94,7 +94,10 @@ def test_choose_picks_by_each_rule() -> None:
     records = [record("a", [(10, 5.0, -1.0, 100.0), (20, 1.0, -0.5, 20.0)]),
                record("b", [(10, 9.0, -2.0, 10.0), (20, float("nan"), -0.1, 50.0)])]
     chosen = {c["rule"]: c["path"] for c in study.choose(records, {"cq2l": ["a", "b"]})}
-    assert chosen == {"fqe": "b/10", "td": "b/20", "oracle": "a/10", "default": "a/20"}
+    assert chosen == {"fqe_final": "a/20", "fqe": "b/10", "td": "b/20", "oracle": "a/10", "default": "a/20"}
+    records[1]["candidates"][1]["fqe"] = 6.0  # b's final now beats a's final, not b's earlier candidate
+    chosen = {c["rule"]: c["path"] for c in study.choose(records, {"cq2l": ["a", "b"]})}
+    assert chosen["fqe_final"] == "b/20" and chosen["fqe"] == "b/10"
 
 
 def test_evaluate_batched_matches_one_episode_at_a_time() -> None:
