@@ -727,6 +727,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     """
     folder = workdir / "parts" / part.name
     manifest_path = folder / "manifest.json"
+    earlier_seconds = json.loads(manifest_path.read_text())["wall_seconds"] if manifest_path.exists() else 0.0
     started = time.perf_counter()
     skip = {k: v for k, v in unavailable_learners(plan).items() if k in {lp.name for lp in part.learners(plan)}}
     for name, reason in skip.items():
@@ -742,7 +743,8 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
                 "runs": len(runs), "learners": [lp.name for lp in part.learners(plan) if lp.name not in skip],
                 "skipped_learners": skip, "seeds": list(plan.seeds), "steps": part.env.steps,
                 "test_episodes": plan.test_episodes, "records": sorted(r["folder"] for r in records),
-                "wall_seconds": round(time.perf_counter() - started, 1),
+                # a part run again (more learners, a new rule) adds to the time spent on it
+                "wall_seconds": round(time.perf_counter() - started + earlier_seconds, 1),
                 "run_wall_seconds": round(sum(r["wall_seconds"] for r in records), 1), "complete": True}
     write_atomic(manifest_path, json.dumps(manifest, indent=1) + "\n")
     log(f"  part {part.name} done: {len(runs)} runs, {len(tested)} candidates tested, "

@@ -135,8 +135,9 @@ def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: P
     readme = (out / "README.md").read_text()
     assert "| cq2l |" in readme and "184.0" in readme  # the paper's number beside ours
     tests = json.loads((work / "parts" / part.name / "test_returns.json").read_text())
-    study.run_part(plan, part, work, jobs=1, log=lambda _m: None)
+    again = study.run_part(plan, part, work, jobs=1, log=lambda _m: None)
     assert json.loads((work / "parts" / part.name / "test_returns.json").read_text()) == tests
+    assert again["wall_seconds"] >= manifest["wall_seconds"]  # the time spent before is kept, not replaced
 
 
 def test_every_learner_gets_the_same_budget() -> None:
