@@ -6,7 +6,7 @@ trainer_node:
     env_id: MountainCar-v0
     alpha: 4.0            # tuned for this noisy dataset (README)
     lambda_init: data     # 1/std of each input: the velocity stays below 0.07
-    max_updates: 20000    # 0 trains until shut down
+    max_updates: 60000    # chosen on validation episodes (README, "Learning results"); 0 trains until shut down
 
 gym_bridge_node:
   ros__parameters:

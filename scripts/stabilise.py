@@ -9,7 +9,9 @@ parts, at batch 16, and ``--sweep`` of these sweeps, each as ``cq2l sweep BAG --
 ``--batch-size 32,64 --steps 30000 --eval-every 1500 --checkpoint-every 6000``; Acrobot ``dqn-s1``
 ``--alpha 4.0 --encoding arctan --batch-size 16,32 --steps 20000 --checkpoint-every 4000``;
 MountainCar ``energy-s1`` ``--alpha 4.0 --lambda-init data --batch-size 16,32 --steps 20000
---checkpoint-every 4000``; with ``--learners cq2l --episodes 20 --ensemble 3``.)
+--checkpoint-every 4000``, and at the new batch size ``--alpha 1.0,4.0 --lambda-init data --steps 60000
+--eval-every 3000 --checkpoint-every 12000`` (folder ``mountaincar-energy-s1-long``); with
+``--learners cq2l --episodes 20 --ensemble 3``.)
 
 The script reads the study's tuning records (``run.json``) and candidate checkpoints of the given parts
 and, per learner, for its default configuration (the grid's first) and every training seed,
