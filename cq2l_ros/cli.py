@@ -302,29 +302,59 @@ def learner_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {s.name: getattr(args, s.name) for s in settings()}
 
 
-def train_config(args: argparse.Namespace, env_id: str) -> LearnerConfig:
-    """The ``LearnerConfig`` of a new ``cq2l train`` run: the preset, the flags given, and the
-    learning-rate schedule ending at ``--steps``, for the task of ``load_dataset`` (or of the
-    task flags, or the preset ``env_id``).
+def environment_defaults(args: argparse.Namespace, task: Any) -> dict[str, Any]:
+    """The settings of the environment's ``config/*.yaml`` a new run of ``task`` takes
+    (``learners.environment_settings``): for a gym preset, those no flag gives, with
+    ``schedule_steps`` unless ``--steps`` is given; ``{}`` for any other task.
     """
-    from cq2l_ros.learners import make_config, task_settings
+    from cq2l_ros.learners import environment_settings
+
+    if not task.is_preset:
+        return {}
+    given = {name for name, value in learner_overrides(args).items() if value is not None}
+    if args.steps is not None:
+        given.add("schedule_steps")
+    return {name: value for name, value in environment_settings(args.learner, task.name).items() if name not in given}
+
+
+def train_config(args: argparse.Namespace, env_id: str) -> LearnerConfig:
+    """The ``LearnerConfig`` of a new ``cq2l train`` run: the preset, the environment's config
+    settings (``environment_defaults``), the flags given, and the learning-rate schedule ending
+    at ``--steps``, for the task of ``load_dataset`` (or of the task flags, or the preset
+    ``env_id``). Leaves the run's length in ``args.steps`` and the config settings taken in
+    ``args.environment_settings``.
+    """
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, make_config, task_settings
 
     task = getattr(args, "resolved_task", None) or task_from_args(args) or preset(env_id)
-    overrides = {**learner_overrides(args), **task_settings(task, args.encoding)}
-    return make_config(args.learner, **overrides, schedule_steps=args.steps)
+    from_env = environment_defaults(args, task)
+    args.steps = args.steps if args.steps is not None else from_env.get("schedule_steps", DEFAULT_TRAIN_STEPS)
+    args.environment_settings = from_env
+    given = {name: value for name, value in learner_overrides(args).items() if value is not None}
+    overrides = {**from_env, **given,
+                 **task_settings(task, args.encoding or from_env.get("encoding")), "schedule_steps": args.steps}
+    return make_config(args.learner, **overrides)
+
+
+def _environment_line(task: Any, applied: dict[str, Any]) -> str:
+    """``settings from config/mountaincar.yaml: alpha 4.0, lambda_init data, steps 60000``."""
+    from cq2l_ros.resources import config_file
+
+    parts = [f"{'steps' if name == 'schedule_steps' else name} {value}" for name, value in applied.items()]
+    return f"settings from config/{config_file(task.name).name}: {', '.join(parts)}"
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """`cq2l train`: offline training from bags."""
     from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-    from cq2l_ros.learners import PRESETS, Learner
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, Learner
     from cq2l_ros.training import train_offline
 
     args.learner_given = args.learner is not None
     args.learner = args.learner or "cq2l"
     if args.learner not in PRESETS:
         raise CliError(f"unknown learner {args.learner!r}; known: {', '.join(PRESETS)}")
-    if args.steps < 1:
+    if args.steps is not None and args.steps < 1:
         raise CliError("--steps must be >= 1")
     if args.candidates < 1:
         raise CliError("--candidates must be >= 1")
@@ -337,6 +367,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out} is a file, not a folder")
     ckpt_path = out / "checkpoint.json"
     changes: list[str] = []
+    args.environment_settings = {}
     if args.resume and ckpt_path.exists():
         # The flags given are applied (and reported), the others keep the checkpoint's values;
         # the schedule is re-planned to end at --steps (README: resuming).
@@ -346,6 +377,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             if args.learner_given and args.learner != saved_learner:
                 raise CliError(f"cannot resume: {ckpt_path} was trained as {saved_learner}, not {args.learner}")
             args.learner = saved_learner
+            if args.steps is None:  # the checkpoint's run length
+                saved_steps = checkpoint.training_state.get("config", {}).get("schedule_steps")
+                args.steps = saved_steps or DEFAULT_TRAIN_STEPS
             held_before = checkpoint.metadata.get("holdout_fraction")  # absent: trained on every episode
             held_now = args.holdout if held_out is not None else None
             if held_before != held_now:
@@ -367,6 +401,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             learner = Learner(train_config(args, env_id))
         except ValueError as err:
             raise CliError(str(err)) from None
+        if args.environment_settings:
+            print(f"cq2l train: {_environment_line(args.resolved_task, args.environment_settings)}", file=sys.stderr)
     bar = Progress(f"train {args.learner} {env_id}", args.steps, not args.quiet)
 
     def progress(done: int, total: int, point) -> None:
@@ -408,6 +444,7 @@ def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described
         "train_seconds": round(result.train_seconds, 2), "wall_seconds": round(result.wall_seconds, 2),
         "checkpoint": str(ckpt_path), "curve": str(out / "curve.csv"), "dataset": described,
         "changed_on_resume": changes, "evaluation_split": "validation", "select": args.select,
+        **_environment_summary(learner.task, getattr(args, "environment_settings", {})),
     }
     returns = (f"final validation return {result.final.mean:.1f} +- {result.final.std:.1f}" if playable
                else "no gym environment to evaluate in")
@@ -422,6 +459,14 @@ def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described
         text += (f"; {args.select} selected the policy at {selection['selected_updates']} updates"
                  + (f" (validation return {score:.1f})" if score is not None else "") + f": {selection['path']}")
     return summary, text
+
+
+def _environment_summary(task: Any, applied: dict[str, Any]) -> dict[str, Any]:
+    """The summary's record of the environment's config settings a new run took."""
+    from cq2l_ros.resources import config_file
+
+    return {"environment_settings": applied,
+            "environment_config": str(config_file(task.name)) if applied else None}
 
 
 #: Where ``cq2l train --select`` writes, inside --out: the candidates, the selected policy and the scores.
@@ -537,14 +582,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     if args.jobs < 1:
         raise CliError("--jobs must be >= 1")
-    if args.steps < 1:
+    if args.steps is not None and args.steps < 1:
         raise CliError("--steps must be >= 1")
     missing = [b for b in args.bags if not str(b).startswith("minari:") and not Path(b).exists()]
     if missing:
         raise CliError(f"no such bag: {missing[0]}")
     members = grid(sweep_axes(args))
-    common = ["--steps", str(args.steps), "--eval-every", str(args.eval_every), "--eval-episodes",
-              str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every), "--select", args.select]
+    # Without --steps each member's length is its environment's (cq2l train).
+    common = ["--steps", str(args.steps)] if args.steps is not None else []
+    common += ["--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+               "--checkpoint-every", str(args.checkpoint_every), "--select", args.select]
     for flag, value in (("--env", args.env), ("--task", args.task), ("--obs-dim", args.obs_dim),
                         ("--n-actions", args.n_actions), ("--mapping", args.mapping), ("--episodes", args.episodes),
                         ("--episode-range", args.episode_range), ("--window", args.window)):
@@ -806,6 +853,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def _steps_default_text() -> str:
+    """How ``--steps`` defaults: the config's ``max_updates`` of each environment, else 20000."""
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, env_config_settings
+
+    by_env = [f"{env.split('-')[0]} {steps}" for env in ENVS
+              if (steps := env_config_settings(env).get("schedule_steps")) is not None]
+    return (f"the environment's config/*.yaml max_updates ({', '.join(by_env)}), else " if by_env else "") \
+        + str(DEFAULT_TRAIN_STEPS)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = argparse.ArgumentParser(
@@ -842,7 +899,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_args(p)
     p.add_argument("--learner", help="cq2l, cq2l_d, cq2l_c, vqdqn, cql_mlp, cq2l_single, bc (default cq2l; "
                    "on --resume the checkpoint's)")
-    p.add_argument("--steps", type=int, default=20_000, help="total updates; a linear schedule ends here (default 20000)")
+    p.add_argument("--steps", type=int, help="total updates; a linear schedule ends here (default: "
+                   f"{_steps_default_text()}; on --resume the checkpoint's)")
     _add_learner_flags(p)
     p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations on validation "
                    "episodes (default 1000)")
@@ -872,7 +930,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learner", help="comma-separated learners (default cq2l)")
     p.add_argument("--seeds", dest="seed", help="seeds: START:STOP or a comma-separated list (default 0)")
     _add_sweep_flags(p)
-    p.add_argument("--steps", type=int, default=20_000, help="updates of each run (default 20000)")
+    p.add_argument("--steps", type=int, help=f"updates of each run (default: {_steps_default_text()})")
     p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations (default 1000)")
     p.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation (default 10)")
     p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints (default 1000)")

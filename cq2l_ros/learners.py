@@ -180,6 +180,46 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The length of a ``cq2l train`` run when neither ``--steps`` nor the environment's config gives one.
+DEFAULT_TRAIN_STEPS = 20_000
+
+
+def env_config_settings(env_id: str) -> dict[str, Any]:
+    """The learner settings of ``env_id``'s ``config/*.yaml`` (the ``trainer_node`` parameters
+    that are ``LearnerConfig`` settings, by name), with ``max_updates`` as ``schedule_steps``
+    when it names an end (> 0). ``{}`` for an environment without a config file.
+    """
+    import yaml
+
+    from cq2l_ros.resources import config_file
+
+    try:
+        path = config_file(env_id)
+        params = yaml.safe_load(path.read_text())["trainer_node"]["ros__parameters"]
+    except (KeyError, FileNotFoundError):
+        return {}
+    found = {s.name: s.kind(params[s.name]) for s in settings() if s.name in params}
+    if params.get("max_updates"):
+        found["schedule_steps"] = int(params["max_updates"])
+    return found
+
+
+def without_preset_settings(learner: str, values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` (``LearnerConfig`` names) without the settings ``learner``'s preset fixes:
+    CQ2L/C, VQ-DQN and BC keep alpha = 0 where an environment's CQ2L uses 4.0.
+    """
+    fixed = PRESETS.get(learner, {})
+    return {name: value for name, value in values.items() if name not in fixed}
+
+
+def environment_settings(learner: str, env_id: str) -> dict[str, Any]:
+    """What a new run of ``learner`` on the gym task ``env_id`` starts from where no flag says
+    otherwise: the environment's config settings (``env_config_settings``; ``schedule_steps``
+    is the run's length) except those the learner's preset fixes.
+    """
+    return without_preset_settings(learner, env_config_settings(env_id))
+
+
 def make_config(learner: str = "cq2l", **overrides: Any) -> LearnerConfig:
     """The config of a preset with ``overrides`` (``None`` values are ignored)."""
     if learner not in PRESETS:

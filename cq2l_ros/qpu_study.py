@@ -144,18 +144,16 @@ def study_points(shots: tuple[int, ...] = SHOTS, rates: tuple[float, ...] = DEPO
 
 def config_train_flags(env_id: str) -> list[str]:
     """``cq2l train`` flags of the environment's ``config/*.yaml``: ``max_updates`` as ``--steps``
-    and every ``trainer_node`` parameter that is a learner setting as its flag.
+    and every ``trainer_node`` parameter that is a learner setting as its flag
+    (``learners.env_config_settings``).
     """
-    import yaml
+    from cq2l_ros.learners import env_config_settings, settings
 
-    from cq2l_ros.learners import settings
-    from cq2l_ros.resources import config_file
-
-    params = yaml.safe_load(config_file(env_id).read_text())["trainer_node"]["ros__parameters"]
-    flags = ["--steps", str(params["max_updates"])] if params.get("max_updates") else []
+    values = env_config_settings(env_id)
+    flags = ["--steps", str(values["schedule_steps"])] if "schedule_steps" in values else []
     for setting in settings():
-        if setting.name in params and setting.name != "env_id":
-            flags += [setting.option, str(params[setting.name])]
+        if setting.name in values:
+            flags += [setting.option, str(values[setting.name])]
     return flags
 
 

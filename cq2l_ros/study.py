@@ -410,13 +410,14 @@ def _read_curve(path: Path) -> dict[int, float]:
 
 def learner_base_flags(learner: str, base_flags: Sequence[str]) -> list[str]:
     """The environment's ``config/*.yaml`` flags a learner trains with: all but the settings its
-    preset fixes (CQ2L/C, VQ-DQN and BC keep α = 0 where the environment's CQ2L uses 4.0).
+    preset fixes (``learners.without_preset_settings``, the rule of a ``cq2l train`` run's defaults).
     """
-    from cq2l_ros.learners import PRESETS
+    from cq2l_ros.learners import settings, without_preset_settings
 
-    fixed = {f"--{name.replace('_', '-')}" for name in PRESETS.get(learner, {})}
-    pairs = zip(base_flags[::2], base_flags[1::2])
-    return [part for flag, value in pairs if flag not in fixed for part in (flag, value)]
+    name_of = {s.option: s.name for s in settings()}
+    pairs = list(zip(base_flags[::2], base_flags[1::2]))
+    kept = without_preset_settings(learner, {name_of.get(flag, flag): value for flag, value in pairs})
+    return [part for flag, value in pairs if name_of.get(flag, flag) in kept for part in (flag, value)]
 
 
 def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
