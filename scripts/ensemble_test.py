@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ensemble", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "ensemble_test.csv"))
+    parser.add_argument("--append", action="store_true", help="keep the rows of other parts already in --out")
     args = parser.parse_args(argv)
     from cq2l_ros.study import LEARNERS, config_label, default_plan, select_parts
 
@@ -88,6 +89,10 @@ def main(argv: list[str] | None = None) -> int:
                              "min": round(float(values.min()), 2)})
                 print(" ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
     out = Path(args.out)
+    if args.append and out.exists():
+        done = {row["part"] for row in rows}
+        with out.open() as f:
+            rows = [row for row in csv.DictReader(f) if row["part"] not in done] + rows
     with out.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
