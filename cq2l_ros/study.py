@@ -772,7 +772,11 @@ def finished_parts(workdir: Path) -> list[str]:
     return sorted(str(p.parent.relative_to(root)) for p in root.glob("**/manifest.json")) if root.exists() else []
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> Path:
+def write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str] | None = None) -> Path:
+    """Write ``rows`` atomically as CSV (``columns``, default the first row's keys; floats to 6
+    significant digits, non-finite and ``None`` as empty cells); the path.
+    """
+    columns = list(columns if columns is not None else (rows[0] if rows else ()))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
@@ -883,11 +887,11 @@ def write_results(workdir: Path, out: Path, parts: Sequence[str] | None = None, 
     parts = list(parts) if parts is not None else finished_parts(workdir)
     rows = collect_rows(workdir, parts, reps)
     out.mkdir(parents=True, exist_ok=True)
-    _write_csv(out / "runs.csv", rows["runs"], RUN_COLUMNS)
-    _write_csv(out / "selections.csv", rows["selections"], SELECTION_COLUMNS)
-    _write_csv(out / "summary.csv", rows["summary"], SUMMARY_COLUMNS)
-    _write_csv(out / "criterion.csv", rows["criterion"], CRITERION_COLUMNS)
-    _write_csv(out / "correlation.csv", rows["correlation"], CORRELATION_COLUMNS)
+    write_csv(out / "runs.csv", rows["runs"], RUN_COLUMNS)
+    write_csv(out / "selections.csv", rows["selections"], SELECTION_COLUMNS)
+    write_csv(out / "summary.csv", rows["summary"], SUMMARY_COLUMNS)
+    write_csv(out / "criterion.csv", rows["criterion"], CRITERION_COLUMNS)
+    write_csv(out / "correlation.csv", rows["correlation"], CORRELATION_COLUMNS)
     manifests = [load_part(workdir, p)[0] for p in parts]
     write_atomic(out / "parts.json", json.dumps(manifests, indent=1) + "\n")
     from cq2l_ros.plotting import PlotError

@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 from cq2l_ros import protocol  # noqa: E402
 from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy, ensemble_checkpoint  # noqa: E402
 from cq2l_ros.evaluation import evaluate_policies  # noqa: E402
+from cq2l_ros.study import write_csv  # noqa: E402
 
 
 def test_return(policy: GreedyPolicy, env_id: str, run_seed: int, episodes: int) -> float:
@@ -93,10 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         done = {row["part"] for row in rows}
         with out.open() as f:
             rows = [row for row in csv.DictReader(f) if row["part"] not in done] + rows
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out, rows)
     print(f"wrote {out}")
     return 0
 

@@ -13,7 +13,6 @@ the study (``study.HEADLINE_RULE``); the oracle, which reads validation episodes
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cq2l_ros import protocol  # noqa: E402
-from cq2l_ros.study import LEARNERS, RULES, choose, config_label, default_plan, part_name  # noqa: E402
+from cq2l_ros.study import LEARNERS, RULES, choose, config_label, default_plan, part_name, write_csv  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,10 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append({"runs": "all", "dataset": "mean over the folders", "rule": rule, "seeds": "",
                      "mean_validation_return": round(mean, 2), "at_goal": ""})
         print(f"over all: {rule} {mean:.1f}")
-    with Path(args.out).open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(Path(args.out), rows)
     print(f"wrote {args.out}")
     return 0
 

@@ -36,7 +36,6 @@ per-seed goal (``protocol.GOALS``: CartPole 190, Acrobot -90, MountainCar -125) 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from collections import defaultdict
@@ -54,6 +53,7 @@ import numpy as np  # noqa: E402
 from cq2l_ros import protocol  # noqa: E402
 from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy, ensemble_checkpoint  # noqa: E402
 from cq2l_ros.evaluation import evaluate_policies  # noqa: E402
+from cq2l_ros.study import write_csv  # noqa: E402
 
 
 def goal_threshold(env_id: str) -> float:
@@ -179,10 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     if not rows:
         parser.error("no runs found under --runs / --sweep")
     out = Path(args.out)
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out, rows)
     print(f"wrote {out}")
     return 0
 
