@@ -22,26 +22,33 @@ N_STATES, GAMMA = 5, 0.9
 RIGHT, BACK = 0, 1
 
 
-def chain_mdp(episodes: int = 150, seed: int = 0) -> Transitions:
-    """A deterministic chain 0 -> 1 -> ... -> N (terminal): RIGHT moves on with reward 1, BACK
-    returns to 0 with reward 0. Observations are one-hot states; the behaviour is uniform random
-    (20-step time limit), so every state-action pair is in the data.
+def random_walk_data(n_states: int, step, horizon: int, episodes: int, seed: int) -> Transitions:
+    """Uniform-random behaviour on states 0..n_states (terminal) from 0: ``step(state, action)``
+    gives the next state, reward 1 for action 0; one-hot observations, a ``horizon``-step limit.
     """
     rng = np.random.default_rng(seed)
     rows = []
     for _ in range(episodes):
         state = 0
-        for t in range(20):
+        for t in range(horizon):
             action = int(rng.integers(2))
-            nxt = state + 1 if action == RIGHT else 0
-            terminated = nxt == N_STATES
-            rows.append((state, action, float(action == RIGHT), nxt, terminated, t == 19 and not terminated))
+            nxt = step(state, action)
+            terminated = nxt == n_states
+            rows.append((state, action, float(action == 0), nxt, terminated, t == horizon - 1 and not terminated))
             state = nxt
             if terminated:
                 break
-    eye = np.eye(N_STATES + 1)
+    eye = np.eye(n_states + 1)
     s, a, r, s2, term, trunc = (np.array(c) for c in zip(*rows))
     return Transitions(eye[s], a.astype(np.int64), r, eye[s2], term.astype(bool), trunc.astype(bool))
+
+
+def chain_mdp(episodes: int = 150, seed: int = 0) -> Transitions:
+    """A deterministic chain 0 -> 1 -> ... -> N (terminal): RIGHT moves on with reward 1, BACK
+    returns to 0 with reward 0. Observations are one-hot states; the behaviour is uniform random
+    (20-step time limit), so every state-action pair is in the data.
+    """
+    return random_walk_data(N_STATES, lambda state, action: state + 1 if action == RIGHT else 0, 20, episodes, seed)
 
 
 def always(action: int):
@@ -278,22 +285,8 @@ def long_chain(episodes: int = 30, seed: int = 0) -> Transitions:
     stays with reward 0, like surviving a step or not; one-hot observations, uniform random
     behaviour, a time limit of 4 * LONG_STATES steps, so each state-action pair appears often.
     """
-    rng = np.random.default_rng(seed)
-    rows = []
-    for _ in range(episodes):
-        state = 0
-        for t in range(4 * LONG_STATES):
-            action = int(rng.integers(2))
-            nxt = state + 1 if action == MOVE else state
-            terminated = nxt == LONG_STATES
-            rows.append((state, action, float(action == MOVE), nxt, terminated,
-                         t == 4 * LONG_STATES - 1 and not terminated))
-            state = nxt
-            if terminated:
-                break
-    eye = np.eye(LONG_STATES + 1)
-    s, a, r, s2, term, trunc = (np.array(c) for c in zip(*rows))
-    return Transitions(eye[s], a.astype(np.int64), r, eye[s2], term.astype(bool), trunc.astype(bool))
+    return random_walk_data(LONG_STATES, lambda state, action: state + 1 if action == MOVE else state,
+                            4 * LONG_STATES, episodes, seed)
 
 
 def moves_until(k: int):
