@@ -70,16 +70,27 @@ def averaged_checkpoint(checkpoints: list[Checkpoint]) -> Checkpoint:
     return Checkpoint(first.architecture, networks, list(first.policy), dict(first.metadata), None, first.task)
 
 
-def rule_policies(candidates: list[dict]) -> dict[str, list[Checkpoint]]:
-    """Per rule, the checkpoints whose mean Q-values it serves (candidates in update order)."""
+def rule_policies(candidates: list[dict]) -> dict[str, Checkpoint]:
+    """Per rule, the model it serves (candidates in update order); the mean-Q rules are the
+    model ``cq2l ensemble`` writes."""
     loaded = [Checkpoint.load(c["path"]) for c in candidates]
     best = max(range(len(candidates)), key=lambda i: (candidates[i]["fqe"], candidates[i]["updates"]))
-    rules = {"final": [loaded[-1]], "fqe": [loaded[best]]}
+    rules = {"final": loaded[-1], "fqe": loaded[best]}
     for k in (2, 3, 5):
         if k <= len(loaded):
-            rules[f"qavg-{k}"] = loaded[-k:]
-            rules[f"wavg-{k}"] = [averaged_checkpoint(loaded[-k:])]
+            rules[f"qavg-{k}"] = ensemble_checkpoint(loaded[-k:])
+            rules[f"wavg-{k}"] = averaged_checkpoint(loaded[-k:])
     return rules
+
+
+def validation_return(model: Checkpoint, env_id: str, run_seed: int, episodes: int) -> float:
+    """Mean greedy return of ``model`` on ``episodes`` validation episodes of ``run_seed``."""
+    served = GreedyPolicy(model)
+
+    def act(_owners: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        return np.argmax(served.q_values(obs), axis=1)
+
+    return float(np.mean(evaluate_policies(act, env_id, [run_seed], episodes, protocol.VALIDATION)[0].returns))
 
 
 def config_rows(records: dict[int, dict], learner: str, config: str, episodes: int,
@@ -95,27 +106,16 @@ def config_rows(records: dict[int, dict], learner: str, config: str, episodes: i
     returns: dict[str, dict[int, float]] = defaultdict(dict)
     for seed, record in sorted(records.items()):
         cands = sorted(record["candidates"], key=lambda c: c["updates"])
-        for rule, checkpoints in rule_policies(cands).items():
-            policies = [GreedyPolicy(c) for c in checkpoints]
-
-            def act(_owners: np.ndarray, obs: np.ndarray, policies=policies) -> np.ndarray:
-                return np.argmax(np.mean([p.q_values(obs) for p in policies], axis=0), axis=1)
-
-            result = evaluate_policies(act, env_id, [seed], episodes, protocol.VALIDATION)[0]
-            returns[rule][seed] = float(np.mean(result.returns))
+        for rule, model in rule_policies(cands).items():
+            returns[rule][seed] = validation_return(model, env_id, seed, episodes)
     if ensemble > 1:  # every set of `ensemble` seeds' final checkpoints, served as one mean-Q policy
         from itertools import combinations
 
         finals = {seed: Checkpoint.load(max(r["candidates"], key=lambda c: c["updates"])["path"])
                   for seed, r in records.items()}
         for index, members in enumerate(combinations(sorted(finals), ensemble)):
-            served = GreedyPolicy(ensemble_checkpoint([finals[m] for m in members]))  # what cq2l ensemble writes
-
-            def act_ensemble(_owners: np.ndarray, obs: np.ndarray, served=served) -> np.ndarray:
-                return np.argmax(served.q_values(obs), axis=1)
-
-            result = evaluate_policies(act_ensemble, env_id, [index], episodes, protocol.VALIDATION)[0]
-            returns[f"seeds-{ensemble}"][index] = float(np.mean(result.returns))
+            model = ensemble_checkpoint([finals[m] for m in members])  # what cq2l ensemble writes
+            returns[f"seeds-{ensemble}"][index] = validation_return(model, env_id, index, episodes)
     dataset = next(iter(records.values()))["dataset"]
     for rule, per_seed in returns.items():
         values = np.array([per_seed[s] for s in sorted(per_seed)])
