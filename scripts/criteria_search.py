@@ -1,9 +1,9 @@
 """Offline selection criteria and within-seed ensembles that might replace ``fqe_final``, on validation returns only.
 
-    CQ2L_THREADS=1 python scripts/criteria_search.py --runs /work/study/v2/runs/cartpole/dqn-s1 \
-        --runs /work/study/v2/runs/cartpole/dqn-s2 --runs /work/study/v2/runs/cartpole/random \
-        --runs /work/study/v2/runs/acrobot/dqn-s1 --runs /work/study/v2/runs/mountaincar/energy-s1 \
-        --datasets /work/datasets --episodes 20
+    CQ2L_THREADS=1 python scripts/criteria_search.py --runs STUDY_WORKDIR/runs/cartpole/dqn-s1 \
+        --runs STUDY_WORKDIR/runs/cartpole/dqn-s2 --runs STUDY_WORKDIR/runs/cartpole/random \
+        --runs STUDY_WORKDIR/runs/acrobot/dqn-s1 --runs STUDY_WORKDIR/runs/mountaincar/energy-s1 \
+        --datasets DATASETS --episodes 20
 
 (the command that wrote ``docs/results/criteria_search.csv`` and ``docs/results/criteria_spearman.csv``,
 on the study's five *choice datasets*, the only ones any choice may look at; the script refuses
@@ -243,7 +243,8 @@ def spearman_rows(dataset: str, cands: Sequence[dict]) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", action="append", required=True, help="a study part's runs folder (repeatable)")
-    parser.add_argument("--datasets", default="/work/datasets", help="the study's bag root (its --datasets)")
+    parser.add_argument("--datasets", default="runs/reproduce/datasets",
+                        help="the study's bag root (its --datasets; default: cq2l reproduce's)")
     parser.add_argument("--learner", default="cq2l")
     parser.add_argument("--episodes", type=int, default=20, help="validation episodes per seed for the ensemble rules")
     parser.add_argument("--other-datasets", action="store_true", help="allow parts outside the choice datasets")
