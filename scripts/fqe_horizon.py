@@ -43,6 +43,7 @@ from cq2l_ros.checkpoint import Checkpoint  # noqa: E402
 from cq2l_ros.data.minari_io import read_datasets  # noqa: E402
 from cq2l_ros.envs import env_spec  # noqa: E402
 from cq2l_ros.selection import FQEConfig, checkpoint_q_values, fitted_q_evaluations, spearman  # noqa: E402
+from cq2l_ros.study import write_csv  # noqa: E402
 
 LEARNER_GAMMA = 0.99  # every study learner's discount
 #: name -> (horizon multiple k of the discount 1 - 1 / (k T); 0: the learner's 0.99, FQE iterations)
@@ -201,10 +202,7 @@ def write_table(out: Path, rows: list[dict], records: list[dict], solved: float)
     oracle = summary_rows(records, "validation_return", solved,
                           {"variant": "oracle", "discount": "", "iterations": "", "states": "", "fqe_seconds": ""})
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows([*rows, *oracle])
+    write_csv(out, [*rows, *oracle], COLUMNS)
 
 
 if __name__ == "__main__":
