@@ -284,6 +284,18 @@ def _add_learner_flags(parser: argparse.ArgumentParser) -> None:
                             help=help_text)
 
 
+class _SweepAxis(argparse.Action):
+    """Store a sweep axis's values; the flag given twice is an error (argparse would keep the last
+    silently, and a user who wrote ``--alpha 0.25 --alpha 1`` meant both).
+    """
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        if getattr(namespace, self.dest, None) is not None:
+            parser.error(f"{option_string} given twice: give one axis its values as one list, a,b,c")
+        setattr(namespace, self.dest, values)
+
+
 def _add_sweep_flags(parser: argparse.ArgumentParser) -> None:
     """The learner flags of ``cq2l train``, each taking a comma-separated list of values to sweep."""
     from cq2l_ros.learners import settings
@@ -292,7 +304,8 @@ def _add_sweep_flags(parser: argparse.ArgumentParser) -> None:
         if setting.name == "seed":
             continue  # --seeds
         choices = f" ({', '.join(setting.choices)})" if setting.choices else ""
-        parser.add_argument(setting.option, dest=setting.name, help=f"{setting.help}{choices}: values to sweep, a,b,c")
+        parser.add_argument(setting.option, dest=setting.name, action=_SweepAxis,
+                            help=f"{setting.help}{choices}: values to sweep, a,b,c")
 
 
 def learner_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -927,8 +940,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Every combination of the values given runs as one `cq2l train` in a process of its "
                        "own, written to OUT/<member>/; members already done are skipped, so re-running resumes.")
     _add_dataset_args(p)
-    p.add_argument("--learner", help="comma-separated learners (default cq2l)")
-    p.add_argument("--seeds", dest="seed", help="seeds: START:STOP or a comma-separated list (default 0)")
+    p.add_argument("--learner", action=_SweepAxis, help="comma-separated learners (default cq2l)")
+    p.add_argument("--seeds", dest="seed", action=_SweepAxis,
+                   help="seeds: START:STOP or a comma-separated list (default 0)")
     _add_sweep_flags(p)
     p.add_argument("--steps", type=int, help=f"updates of each run (default: {_steps_default_text()})")
     p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations (default 1000)")

@@ -83,6 +83,18 @@ def test_bad_sweep_values_are_one_line_errors_before_anything_runs(bag, tmp_path
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flag,first,second", [("--alpha", "0.25", "1.0"), ("--seeds", "0:2", "3"),
+                                                ("--learner", "cq2l", "bc")])
+def test_a_sweep_axis_given_twice_is_an_error_not_the_last_value(bag, tmp_path, capsys, flag, first, second):
+    out = tmp_path / "sweep"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["sweep", bag, *COMMON, flag, first, flag, second, "--out", str(out)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{flag} given twice" in err and "a,b,c" in err
+    assert not out.exists()
+
+
 def test_vectorised_sweep_members_are_the_runs_made_alone(bag, tmp_path, capsys):
     out = tmp_path / "sweep"
     (out / "learner-cq2l_d_seed-0").mkdir(parents=True)
