@@ -537,6 +537,8 @@ def tune_group(runs: Sequence[RunSpec], workdir: Path) -> list[dict[str, Any]]:
 
     started = time.perf_counter()
     common, _ = train_flags(runs[0])
+    if any(train_flags(run)[0] != common for run in runs):
+        raise ValueError("a vectorised group's runs must share their common flags (study._stack_groups)")
     members = [Member(run.folder, train_flags(run)[1]) for run in runs]
     outcomes = run_group(members, [runs[0].bag], common, workdir).get("members", {})
     failed = [f"{name}: {o.get('error')}" for name, o in outcomes.items() if o.get("status") != "ok"]
@@ -581,15 +583,22 @@ def _stack_groups(runs: Sequence[RunSpec], jobs: int) -> tuple[list[list[RunSpec
     """``(groups, alone)``: ``sweep.vectorised_groups`` of the ``cq2l train`` runs (one part's)."""
     from cq2l_ros.sweep import Member, vectorised_groups
 
-    stackable = [r for r in runs if r.kind == "cq2l"]
     alone = [r for r in runs if r.kind != "cq2l"]
-    if not stackable:
-        return [], alone
-    by_name = {r.folder: r for r in stackable}
-    common, _ = train_flags(stackable[0])
-    members = [Member(r.folder, train_flags(r)[1]) for r in stackable]
-    groups, single = vectorised_groups(members, [stackable[0].bag], common, Path("."), jobs)
-    return [[by_name[m.name] for m in g] for g in groups], alone + [by_name[m.name] for m in single]
+    # A group trains with one set of common flags, so only runs with the same ones may share a
+    # group: the environment's flags differ by learner (CQ2L/C and VQ-DQN drop its alpha).
+    by_common: dict[tuple[str, ...], list[RunSpec]] = defaultdict(list)
+    for run in runs:
+        if run.kind == "cq2l":
+            by_common[tuple(train_flags(run)[0])].append(run)
+    groups: list[list[RunSpec]] = []
+    for common, stackable in by_common.items():
+        by_name = {r.folder: r for r in stackable}
+        members = [Member(r.folder, train_flags(r)[1]) for r in stackable]
+        found, single = vectorised_groups(members, [stackable[0].bag], list(common), Path("."),
+                                          max(1, jobs // len(by_common)))
+        groups += [[by_name[m.name] for m in g] for g in found]
+        alone += [by_name[m.name] for m in single]
+    return groups, alone
 
 
 def _tune_task(task: tuple[tuple[RunSpec, ...], str]) -> list[dict[str, Any]]:

@@ -189,6 +189,32 @@ def test_environment_settings_make_each_learners_default_and_never_undo_a_preset
     assert all(lp.grid(cartpole.base_flags) == lp.configs for lp in study.LEARNERS)  # finished parts keep their runs
 
 
+@pytest.mark.parametrize("env_id,part_name", [("MountainCar-v0", "mountaincar/energy-s3/quantum"),
+                                               ("Acrobot-v1", "acrobot/dqn-s3/quantum")])
+def test_a_vectorised_group_trains_each_member_with_its_own_environment_flags(env_id: str, part_name: str) -> None:
+    # A group trains with one set of common flags (its first run's): CQ2L/C and VQ-DQN in a group
+    # led by CQ2L/D took the environment's alpha 4.0 and trained as CQ2L/D.
+    from cq2l_ros.cli import learner_overrides
+    from cq2l_ros.learners import make_config
+    from cq2l_ros.sweep import Member, member_arguments
+
+    plan = study.default_plan([env_id])
+    part = study.select_parts(plan, [part_name])[0]
+    runs = study.part_runs(plan, part, "bag")
+    groups, alone = study._stack_groups(runs, 2)
+    assert sum(map(len, groups)) + len(alone) == len(runs) and len(groups) >= 2
+    for group in groups:
+        common = study.train_flags(group[0])[0]  # what tune_group trains the whole group with
+        for run in group:
+            args = member_arguments(Member(run.folder, study.train_flags(run)[1]), ["bag"], common, Path("."))
+            in_group = make_config(run.learner, **learner_overrides(args))
+            alone_args = member_arguments(Member(run.folder, study.train_flags(run)[1]), ["bag"],
+                                          study.train_flags(run)[0], Path("."))
+            assert in_group == make_config(run.learner, **learner_overrides(alone_args)), (run.learner, run.config)
+            if run.learner in ("cq2l_c", "vqdqn"):
+                assert in_group.alpha == 0.0
+
+
 def test_d3rlpy_peer_trains_on_the_bag_and_saves_candidates(tmp_path: Path) -> None:
     pytest.importorskip("d3rlpy", reason="d3rlpy is not installed (an optional peer: pip install -r requirements-d3rlpy.txt)")
     from cq2l_ros.data.minari_io import read_datasets
