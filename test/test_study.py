@@ -140,6 +140,30 @@ def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: P
     assert again["wall_seconds"] >= manifest["wall_seconds"]  # the time spent before is kept, not replaced
 
 
+def test_a_candidate_trained_again_is_tested_again(tuned, tmp_path: Path, monkeypatch) -> None:
+    # Test returns are cached by checkpoint path; a run trained again (its folder removed, or a
+    # fix) writes new checkpoints at the same paths, which must not inherit the old returns.
+    _, _, records, _, _ = tuned
+    done = tmp_path / "test_returns.json"
+    first = study.test_returns(records, "CartPole-v0", 2, done, jobs=1, log=lambda _m: None)
+    paths = [c["path"] for r in records for c in r["candidates"]]
+    changed, other = next((a, b) for a in paths for b in paths if Path(a).read_bytes() != Path(b).read_bytes())
+    saved = Path(changed).read_bytes()
+    tested: list[str] = []
+    real = study._test_task
+    monkeypatch.setattr(study, "_test_task", lambda task: (tested.append(task[0]), real(task))[1])
+    try:
+        Path(changed).write_bytes(Path(other).read_bytes())  # what training it again would do
+        again = study.test_returns(records, "CartPole-v0", 2, done, jobs=1, log=lambda _m: None)
+    finally:
+        Path(changed).write_bytes(saved)
+    assert tested == [changed]
+    assert {p: again[p] for p in paths if p != changed} == {p: first[p] for p in paths if p != changed}
+    tested.clear()
+    study.test_returns(records, "CartPole-v0", 2, done, jobs=1, log=lambda _m: None)
+    assert tested == [changed]  # restored: its bytes differ from the ones last tested
+
+
 def test_every_learner_gets_the_same_budget() -> None:
     sizes = {lp.name: len(lp.configs) for lp in study.LEARNERS}
     assert len(set(sizes.values())) == 1, sizes
