@@ -106,6 +106,12 @@ class LearnerPlan:
         own = [c for c in configs if c and all(base.get(flag) == value for flag, value in c)]
         return tuple(own + [c for c in configs if c not in own])
 
+    def grid_labels(self, base_flags: Sequence[str] = ()) -> list[str]:
+        """``config_label`` of every configuration of ``grid(base_flags)``, in its order (the
+        order ``choose`` reads: the default first).
+        """
+        return [config_label(c) for c in self.grid(base_flags)]
+
 
 #: The other value of each two-valued input setting of the grids.
 _OTHER_VALUE = {"--encoding": {"linear": "arctan", "arctan": "linear"}, "--lambda-init": {"one": "data", "data": "one"}}
@@ -763,7 +769,7 @@ def run_part(plan: StudyPlan, part: Part, workdir: Path, jobs: int = 1, log: Cal
     bag = str(part.dataset.path(datasets or workdir / "datasets"))
     runs = part_runs(plan, part, bag, skip)
     records = refresh_fqe(tune(runs, workdir, jobs, log, vectorise), workdir, bag, part.env.env_id, log)
-    configs = {lp.name: [config_label(c) for c in lp.grid(part.env.base_flags)] for lp in plan.learners}
+    configs = {lp.name: lp.grid_labels(part.env.base_flags) for lp in plan.learners}
     choices = choose(records, configs)
     write_atomic(folder / "choices.json", json.dumps(choices, indent=1) + "\n")  # before any test episode
     tested = test_returns(records, part.env.env_id, plan.test_episodes, folder / "test_returns.json", jobs, log)

@@ -78,7 +78,6 @@ from cq2l_ros.study import (  # noqa: E402
     _split_data,
     candidate_q_values,
     choose,
-    config_label,
     default_plan,
     part_name,
     write_csv,
@@ -132,7 +131,7 @@ def load_part(folder: Path, learner: str) -> tuple[list[dict], list[str]]:
         raise SystemExit(f"no {learner} run.json under {folder}")
     env = next(e for e in default_plan().envs if e.env_id == records[0]["env_id"])
     plan = next(lp for lp in LEARNERS if lp.name == learner)
-    return records, [config_label(c) for c in plan.grid(env.base_flags)]
+    return records, plan.grid_labels(env.base_flags)
 
 
 def candidates_with_features(records: Sequence[dict], grid: list[str], datasets_root: Path) -> list[dict]:

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cq2l_ros import protocol  # noqa: E402
-from cq2l_ros.study import LEARNERS, RULES, choose, config_label, default_plan, part_name, write_csv  # noqa: E402
+from cq2l_ros.study import LEARNERS, RULES, choose, default_plan, part_name, write_csv  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         records = [json.loads(p.read_text()) for p in sorted(folder.glob("*/*/seed-*/run.json"))]
         records = [r for r in records if r["learner"] in wanted]
         env = envs[records[0]["env_id"]]
-        configs = {lp.name: [config_label(c) for c in lp.grid(env.base_flags)] for lp in LEARNERS}
+        configs = {lp.name: lp.grid_labels(env.base_flags) for lp in LEARNERS}
         goal_iqm, per_seed, _ = protocol.GOALS[env.env_id]
         threshold = goal_iqm if per_seed is None else per_seed
         label = args.label[i] if i < len(args.label) else str(folder)
