@@ -124,7 +124,7 @@ def greedy_features(q: np.ndarray, data_actions: np.ndarray, previous: np.ndarra
             "margin": float(np.mean(top2[:, 1] - top2[:, 0]))}
 
 
-def load_part(folder: Path, learner: str) -> tuple[list[dict], list[str]]:
+def learner_records(folder: Path, learner: str) -> tuple[list[dict], list[str]]:
     """The learner's tuning records of one part's runs folder and its configurations in grid order."""
     records = [json.loads(p.read_text()) for p in sorted(folder.glob(f"{learner}/*/seed-*/run.json"))]
     if not records:
@@ -252,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rows, spearmans = [], []
     for folder in map(Path, args.runs):
-        records, grid = load_part(folder, args.learner)
+        records, grid = learner_records(folder, args.learner)
         env_id = records[0]["env_id"]
         dataset = part_name(env_id, records[0]["dataset"])
         if dataset not in CHOICE_DATASETS and not args.other_datasets:
