@@ -3,7 +3,8 @@
 The study is data (``default_plan``): per environment, its datasets (``datasets.dataset_specs``),
 and per learner a tuning grid of the same size for every learner (three configurations: α for
 the conservative learners, the encoding / input scaling for the ones without a penalty, the
-batch size for behaviour cloning), each configuration trained on ``SEEDS`` training seeds.
+batch size for behaviour cloning), each configuration trained on ``SEEDS`` training seeds. CQ2L trains on every dataset, the
+other learners on the ``ABLATION`` datasets (``--every-learner``: every learner everywhere).
 
 Phases, in this order, for each part (one environment and dataset):
 
@@ -134,6 +135,22 @@ LEARNERS: tuple[LearnerPlan, ...] = (
     LearnerPlan("d3rlpy_cql", tuple((("alpha", a),) for a in ALPHAS), kind="d3rlpy", group="d3rlpy"),
 )
 
+#: The headline learner: the default study trains it on every dataset.
+HEADLINE_LEARNER = "cq2l"
+_QUANTUM = ("cq2l", "cq2l_d", "cq2l_c", "vqdqn")
+_BUT_D3RLPY = tuple(lp.name for lp in LEARNERS if lp.kind != "d3rlpy")
+#: The datasets the default study runs the ablation on, and its learners there (``None``:
+#: every learner); every other dataset trains ``HEADLINE_LEARNER`` alone. These are each
+#: environment's last behaviour seed of the d3rlpy recipe and its expert set, which took part in
+#: no choice, plus the quantum learners on CartPole ``dqn-s1`` (the batch-16 comparison).
+#: d3rlpy's DiscreteCQL, whose update costs several times ours, runs on the recipe's data.
+#: ``default_plan(every_learner=True)`` is every learner on every dataset (about 18 h here).
+ABLATION: dict[str, tuple[str, ...] | None] = {
+    "cartpole/dqn-s1": _QUANTUM, "cartpole/dqn-s3": None, "cartpole/expert": _BUT_D3RLPY,
+    "acrobot/dqn-s3": None, "acrobot/expert": _BUT_D3RLPY,
+    "mountaincar/energy-s3": None, "mountaincar/expert": _BUT_D3RLPY,
+}
+
 
 @dataclass(frozen=True)
 class DatasetPlan:
@@ -146,6 +163,7 @@ class DatasetPlan:
     bag: str | None = None
     spec: Any = None
     collect: tuple[str, ...] = ()  # else: ``cq2l collect`` flags of a bag made under ``root``
+    learners: tuple[str, ...] | None = None  # the learners trained on it (None: the plan's every one)
 
     def path(self, root: Path) -> Path:
         """The bag, made first if needed."""
@@ -186,7 +204,8 @@ class StudyPlan:
     def parts(self) -> list[Part]:
         """One part per environment, dataset and learner group."""
         groups = list(dict.fromkeys(lp.group for lp in self.learners))
-        return [Part(env, data, group) for env in self.envs for data in env.datasets for group in groups]
+        parts = [Part(env, data, group) for env in self.envs for data in env.datasets for group in groups]
+        return [part for part in parts if part.learners(self)]
 
 
 def part_name(env_id: str, dataset: str) -> str:
@@ -216,7 +235,9 @@ class Part:
 
     def learners(self, plan: StudyPlan) -> list[LearnerPlan]:
         """The learners of ``plan`` this part runs."""
-        return [lp for lp in plan.learners if not self.group or lp.group == self.group]
+        own = self.dataset.learners
+        return [lp for lp in plan.learners if (not self.group or lp.group == self.group)
+                and (own is None or lp.name in own)]
 
 
 @dataclass(frozen=True)
@@ -279,12 +300,19 @@ def _dataset_plans(env_id: str) -> tuple[DatasetPlan, ...]:
     return tuple(DatasetPlan(spec.name, env_id, spec=spec) for spec in dataset_specs(env_id))
 
 
-def default_plan(envs: Sequence[str] = ("CartPole-v0", "Acrobot-v1", "MountainCar-v0")) -> StudyPlan:
-    """The full study: every dataset of every environment, every learner, ``SEEDS``."""
+def default_plan(envs: Sequence[str] = ("CartPole-v0", "Acrobot-v1", "MountainCar-v0"),
+                 every_learner: bool = False) -> StudyPlan:
+    """The study of ``docs/results/``: every dataset of every environment, ``SEEDS``; the headline
+    learner on every dataset and the ablation's learners on the ``ABLATION`` datasets (with
+    ``every_learner``: every learner on every dataset).
+    """
     plans = []
     for env_id in envs:
         steps, flags = _env_steps_and_flags(env_id)
-        plans.append(EnvPlan(env_id, steps, _dataset_plans(env_id), flags))
+        datasets = _dataset_plans(env_id)
+        if not every_learner:
+            datasets = tuple(replace(d, learners=ABLATION.get(d.name, (HEADLINE_LEARNER,))) for d in datasets)
+        plans.append(EnvPlan(env_id, steps, datasets, flags))
     return StudyPlan(tuple(plans))
 
 
@@ -1388,7 +1416,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``cq2l reproduce`` to the ``cq2l`` subparsers ``sub``."""
     p = sub.add_parser(
         "reproduce", help="run the learning study (or a part of it) and write docs/results/",
-        description="The study of docs/results/: every learner with the same tuning budget on every dataset, "
+        description="The study of docs/results/: CQ2L on every dataset and the ablation's learners on each "
+        "environment's clean behaviour-seed and expert sets, every learner with the same tuning budget, "
         "checkpoints and configurations chosen offline (FQE headline, held-out TD, validation-episode oracle "
         "beside), test episodes played only after every choice. Runs in parts (one environment and dataset "
         "each), resumable: a finished run or part is not run again.")
@@ -1397,6 +1426,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    "(cartpole/dqn-s1, cartpole); repeatable (default: every part, one after another)")
     p.add_argument("--learners", metavar="A,B", help="run only these learners of each part (comma-separated, e.g. "
                    "cq2l); a later run without it adds the others to the same part")
+    p.add_argument("--every-learner", action="store_true", help="every learner on every dataset (default: CQ2L on "
+                   "every dataset, the whole ablation on each environment's dqn-s3 (energy-s3) and expert sets)")
     p.add_argument("--list", action="store_true", help="list the parts and their run counts, then exit")
     p.add_argument("--estimate", action="store_true", help="measure a short run of each learner and print the "
                    "estimated wall time of each part, then exit")
@@ -1462,7 +1493,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     workdir = Path(args.workdir or ("runs/reproduce_quick" if args.quick else "runs/reproduce"))
     out = Path(args.out or (workdir / "results" if args.quick else "docs/results"))
     try:
-        plan = quick_plan(args.bag) if args.quick else default_plan()
+        plan = quick_plan(args.bag) if args.quick else default_plan(every_learner=args.every_learner)
         if args.learners:
             plan = only_learners(plan, args.learners.split(","))
         parts = select_parts(plan, args.part)

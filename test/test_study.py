@@ -197,7 +197,7 @@ def test_only_learners_restricts_a_part_to_the_learners_named(capsys) -> None:
 
 def test_environment_settings_make_each_learners_default_and_never_undo_a_preset() -> None:
     plan = study.default_plan(["Acrobot-v1"])  # config/acrobot.yaml: alpha 4.0, arctan encoding
-    part = study.select_parts(plan, ["acrobot/dqn-s1/quantum"])[0]
+    part = study.select_parts(plan, ["acrobot/dqn-s3/quantum"])[0]
     runs = study.part_runs(plan, part, "bag")
     by = {(r.learner, study.config_label(r.config)) for r in runs}
     grids = {lp.name: [study.config_label(c) for c in lp.grid(part.env.base_flags)] for lp in study.LEARNERS}
@@ -284,3 +284,37 @@ def test_refresh_fqe_rescores_only_candidates_scored_another_way(tuned, tmp_path
     assert json.loads((copy / old[0]["folder"] / "run.json").read_text())["candidates"] == refreshed[0]["candidates"]
     assert {r["folder"]: (copy / r["folder"] / "run.json").stat().st_mtime_ns for r in old[1:]} == untouched
     assert refreshed[1:] == records[1:]
+
+
+def test_the_default_study_runs_the_ablation_on_its_ablation_datasets_and_cq2l_everywhere() -> None:
+    plan = study.default_plan()
+    names = {p.name: sorted(lp.name for lp in p.learners(plan)) for p in plan.parts()}
+    datasets = {d.name for e in plan.envs for d in e.datasets}
+    assert {n.rsplit("/", 1)[0] for n in names} == datasets  # every dataset has a part
+    for dataset in datasets:
+        quantum = names[f"{dataset}/quantum"]
+        assert "cq2l" in quantum  # the headline learner trains on every dataset
+        if dataset not in study.ABLATION:
+            assert quantum == ["cq2l"] and not any(n.startswith(dataset + "/") and not n.endswith("/quantum")
+                                                   for n in names)
+    every = {lp.name for lp in study.LEARNERS}
+    for dataset, learners in study.ABLATION.items():
+        assert dataset in datasets, dataset
+        ran = {lp for n, lps in names.items() if n.startswith(dataset + "/") for lp in lps}
+        assert ran == set(learners or every) and ran >= {"cq2l", "cq2l_d", "cq2l_c", "vqdqn"}
+    # the ablation of every learner on every environment's clean behaviour-seed and expert sets
+    for env in plan.envs:
+        clean = [d.name for d in env.datasets if d.name.endswith("-s3") or d.name.endswith("/expert")]
+        assert len(clean) == 2 and all(c in study.ABLATION for c in clean)
+        assert {lp for c in clean for n, lps in names.items() if n.startswith(c + "/") for lp in lps} == every
+    assert len(plan.parts()) < len(study.default_plan(every_learner=True).parts()) == 4 * len(datasets)
+    runs = {p.name: len(study.part_runs(plan, p, "")) for p in plan.parts()}
+    assert runs["cartpole/dqn-s2/quantum"] == len(study.ALPHAS) * len(study.SEEDS)
+    assert runs["acrobot/expert/quantum"] == 4 * 3 * len(study.SEEDS)
+
+
+def test_list_names_only_the_parts_of_the_plan(capsys) -> None:
+    assert study.main(["--list", "--part", "cartpole/dqn-s2"]) == 0
+    assert capsys.readouterr().out.strip() == "cartpole/dqn-s2/quantum: 30 runs of 30000 updates"
+    assert study.main(["--list", "--part", "cartpole/dqn-s2", "--every-learner"]) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 4
