@@ -201,6 +201,27 @@ class StudyPlan:
     candidates: int = CANDIDATES
     test_episodes: int = TEST_EPISODES
 
+    def env(self, env_id: str) -> EnvPlan:
+        """The plan of environment ``env_id`` (``KeyError`` if the study has none)."""
+        for env in self.envs:
+            if env.env_id == env_id:
+                return env
+        raise KeyError(f"the study has no environment {env_id!r}")
+
+    def dataset(self, env_id: str, name: str) -> DatasetPlan:
+        """The plan of ``env_id``'s dataset ``name`` (``KeyError`` if it has none)."""
+        for data in self.env(env_id).datasets:
+            if data.name == name:
+                return data
+        raise KeyError(f"{env_id} has no dataset {name!r} in the study")
+
+    def learner(self, name: str) -> LearnerPlan:
+        """The plan of learner ``name`` (``KeyError`` if the study has none)."""
+        for lp in self.learners:
+            if lp.name == name:
+                return lp
+        raise KeyError(f"the study has no learner {name!r}")
+
     def parts(self) -> list[Part]:
         """One part per environment, dataset and learner group."""
         groups = list(dict.fromkeys(lp.group for lp in self.learners))

@@ -73,7 +73,6 @@ from cq2l_ros.envs import env_spec  # noqa: E402
 from cq2l_ros.selection import _ranks, spearman  # noqa: E402
 from cq2l_ros.study import (  # noqa: E402
     EVAL_EPISODES,
-    LEARNERS,
     _finite,
     _split_data,
     candidate_q_values,
@@ -129,16 +128,15 @@ def learner_records(folder: Path, learner: str) -> tuple[list[dict], list[str]]:
     records = [json.loads(p.read_text()) for p in sorted(folder.glob(f"{learner}/*/seed-*/run.json"))]
     if not records:
         raise SystemExit(f"no {learner} run.json under {folder}")
-    env = next(e for e in default_plan().envs if e.env_id == records[0]["env_id"])
-    plan = next(lp for lp in LEARNERS if lp.name == learner)
-    return records, plan.grid_labels(env.base_flags)
+    plan = default_plan()
+    return records, plan.learner(learner).grid_labels(plan.env(records[0]["env_id"]).base_flags)
 
 
 def candidates_with_features(records: Sequence[dict], grid: list[str], datasets_root: Path) -> list[dict]:
     """Every candidate of ``records`` with its seed, configuration, grid ``order``, ``position`` in its
     run (0 = first) and the held-out features of ``greedy_features``."""
     env_id, dataset = records[0]["env_id"], records[0]["dataset"]
-    plan = next(d for e in default_plan().envs for d in e.datasets if d.env_id == env_id and d.name == dataset)
+    plan = default_plan().dataset(env_id, dataset)
     _, held = _split_data(str(plan.path(datasets_root)), env_id)
     n_actions = env_spec(env_id).n_actions
     out = []

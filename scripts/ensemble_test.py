@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "ensemble_test.csv"))
     parser.add_argument("--append", action="store_true", help="keep the rows of other parts already in --out")
     args = parser.parse_args(argv)
-    from cq2l_ros.study import LEARNERS, config_label, default_plan, select_parts
+    from cq2l_ros.study import default_plan, select_parts
 
     plan = default_plan()
     rows = []
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         goal_iqm, per_seed, _ = protocol.GOALS[env_id]
         threshold = goal_iqm if per_seed is None else per_seed
         for learner in args.learners.split(","):
-            config = config_label(next(lp for lp in LEARNERS if lp.name == learner).grid(base)[0])
+            config = plan.learner(learner).grid_labels(base)[0]
             folder = Path(args.workdir) / "runs" / part.data_name / learner / config
             finals = {}
             for path in sorted(folder.glob("seed-*/run.json")):

@@ -168,9 +168,9 @@ def main(argv: list[str] | None = None) -> int:
             if record["learner"] in wanted:
                 by_learner[record["learner"]].setdefault(record["config"], {})[record["seed"]] = record
         for learner, configs in sorted(by_learner.items()):
-            from cq2l_ros.study import LEARNERS, config_label
+            from cq2l_ros.study import default_plan
 
-            grid = [config_label(c) for c in next(lp for lp in LEARNERS if lp.name == learner).configs]
+            grid = default_plan().learner(learner).grid_labels()
             for config in grid if args.all_configs else grid[:1]:
                 rows += config_rows(configs.get(config, {}), learner, config, args.episodes, args.ensemble)
     for folder in map(Path, args.sweep):

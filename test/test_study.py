@@ -318,3 +318,16 @@ def test_list_names_only_the_parts_of_the_plan(capsys) -> None:
     assert capsys.readouterr().out.strip() == "cartpole/dqn-s2/quantum: 30 runs of 30000 updates"
     assert study.main(["--list", "--part", "cartpole/dqn-s2", "--every-learner"]) == 0
     assert len(capsys.readouterr().out.strip().splitlines()) == 4
+
+
+def test_the_plan_finds_an_environment_dataset_and_learner_by_name_or_says_which_is_missing() -> None:
+    plan = study.default_plan(["Acrobot-v1"])
+    assert plan.env("Acrobot-v1") is plan.envs[0]
+    assert plan.dataset("Acrobot-v1", "acrobot/expert").name == "acrobot/expert"
+    assert plan.learner("cq2l_c").grid_labels(plan.envs[0].base_flags)[0] == "base"
+    with pytest.raises(KeyError, match="no environment 'CartPole-v0'"):
+        plan.env("CartPole-v0")
+    with pytest.raises(KeyError, match="no dataset 'acrobot/dqn-s9'"):
+        plan.dataset("Acrobot-v1", "acrobot/dqn-s9")
+    with pytest.raises(KeyError, match="no learner 'cq3l'"):
+        plan.learner("cq3l")
