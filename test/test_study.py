@@ -134,6 +134,7 @@ def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: P
         assert len(list(csv.DictReader(handle))) == sum(len(r["candidates"]) for r in records)
     readme = (out / "README.md").read_text()
     assert "| cq2l |" in readme and "184.0" in readme  # the paper's number beside ours
+    assert "(No figures: not asked for (--no-figures).)" in readme and "matplotlib" not in readme
     tests = json.loads((work / "parts" / part.name / "test_returns.json").read_text())
     again = study.run_part(plan, part, work, jobs=1, log=lambda _m: None)
     assert json.loads((work / "parts" / part.name / "test_returns.json").read_text()) == tests
