@@ -3,8 +3,9 @@
 The study is data (``default_plan``): per environment, its datasets (``datasets.dataset_specs``),
 and per learner a tuning grid of the same size for every learner (three configurations: α for
 the conservative learners, the encoding / input scaling for the ones without a penalty, the
-batch size for behaviour cloning), each configuration trained on ``SEEDS`` training seeds. CQ2L trains on every dataset, the
-other learners on the ``ABLATION`` datasets (``--every-learner``: every learner everywhere).
+batch size for behaviour cloning), each configuration trained on ``SEEDS`` training seeds.
+CQ2L trains on every dataset, the other learners on the ``ABLATION`` datasets
+(``--every-learner``: every learner everywhere).
 
 Phases, in this order, for each part (one environment and dataset):
 
@@ -144,7 +145,7 @@ _BUT_D3RLPY = tuple(lp.name for lp in LEARNERS if lp.kind != "d3rlpy")
 #: environment's last behaviour seed of the d3rlpy recipe and its expert set, which took part in
 #: no choice, plus the quantum learners on CartPole ``dqn-s1`` (the batch-16 comparison).
 #: d3rlpy's DiscreteCQL, whose update costs several times ours, runs on the recipe's data.
-#: ``default_plan(every_learner=True)`` is every learner on every dataset (about 18 h here).
+#: ``default_plan(every_learner=True)`` is every learner on every dataset (about 19 h here).
 ABLATION: dict[str, tuple[str, ...] | None] = {
     "cartpole/dqn-s1": _QUANTUM, "cartpole/dqn-s3": None, "cartpole/expert": _BUT_D3RLPY,
     "acrobot/dqn-s3": None, "acrobot/expert": _BUT_D3RLPY,
