@@ -138,7 +138,7 @@ LEARNERS: tuple[LearnerPlan, ...] = (
 
 #: The headline learner: the default study trains it on every dataset.
 HEADLINE_LEARNER = "cq2l"
-_QUANTUM = ("cq2l", "cq2l_d", "cq2l_c", "vqdqn")
+_QUANTUM = tuple(lp.name for lp in LEARNERS if lp.group == "quantum")
 _BUT_D3RLPY = tuple(lp.name for lp in LEARNERS if lp.kind != "d3rlpy")
 #: The datasets the default study runs the ablation on, and its learners there (``None``:
 #: every learner); every other dataset trains ``HEADLINE_LEARNER`` alone. These are each
