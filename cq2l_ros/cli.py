@@ -184,9 +184,7 @@ def read_robot_logs(args: argparse.Namespace, task: Any):
             parts.append(transitions)
     except (BagError, MappingError, TaskError) as err:
         raise CliError(str(err)) from None
-    for part in parts[:-1]:  # one log's end is no step into the next log
-        part.truncated[-1] = part.truncated[-1] or not part.terminated[-1]
-    return Transitions.concatenate(parts), task
+    return Transitions.join_sources(parts), task  # one log's end is no step into the next log
 
 
 def load_dataset(args: argparse.Namespace):

@@ -65,6 +65,39 @@ def test_multiple_bags_and_subsets(tmp_path):
         both.select_episodes([7])
 
 
+def test_each_bag_ends_its_own_last_episode(tmp_path):
+    # 25 rows, episodes of 10: the last 5 rows carry neither flag
+    a = write_bag(tmp_path / "a", make_transitions(25, 1))
+    b = write_bag(tmp_path / "b", make_transitions(25, 2))
+    one = read_bag(a).transitions
+    both = read_bags([a, b]).transitions
+    assert len(one.episode_bounds()) == 3
+    assert len(both.episode_bounds()) == 6
+    assert both.episode_bounds()[2] == (20, 25) and both.episode_bounds()[3] == (25, 35)
+    assert both.truncated[24] and not both.terminated[24]  # a truncation: the TD target still bootstraps
+    np.testing.assert_array_equal(both.terminated[:25], one.terminated)
+    assert not both.truncated[-1]  # the last source's tail is still an unfinished episode
+    first = both.select_episodes(range(3))
+    np.testing.assert_array_equal(first.to_rows()[:, :-1], one.to_rows()[:, :-1])  # all but the truncated flag
+
+
+def test_the_bundled_bag_twice_holds_twice_its_episodes(capsys):
+    import json
+
+    from cq2l_ros.cli import main
+    from cq2l_ros.resources import BUNDLED_BAG
+
+    counts = []
+    for bags in ([BUNDLED_BAG], [BUNDLED_BAG, BUNDLED_BAG]):
+        assert main(["info", *map(str, bags), "--json"]) == 0
+        counts.append(json.loads(capsys.readouterr().out))
+    once, twice = counts
+    assert twice["episodes"] == 2 * once["episodes"]
+    assert twice["transitions"] == 2 * once["transitions"]
+    assert twice["mean_return"] == pytest.approx(once["mean_return"], rel=1e-12)
+    assert (twice["min_return"], twice["max_return"]) == (once["min_return"], once["max_return"])
+
+
 def _raw_bag(path, topic=TOPIC, msgtype=MSGTYPE, payloads=()):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore

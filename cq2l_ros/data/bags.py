@@ -392,7 +392,9 @@ def read_bag(
 
 
 def read_bags(paths: list[str | os.PathLike], obs_dim: int | None = None, n_actions: int | None = None) -> BagContents:
-    """All transitions of several bags, in the order given (metadata of the first)."""
+    """All transitions of several bags, in the order given (metadata of the first); each bag's
+    last episode ends with it (``Transitions.join_sources``).
+    """
     if not paths:
         raise BagError("no bag given")
     parts = [read_bag(p, obs_dim, n_actions) for p in paths]
@@ -400,7 +402,7 @@ def read_bags(paths: list[str | os.PathLike], obs_dim: int | None = None, n_acti
     if len(dims) > 1:
         raise BagError(f"bags disagree on the observation length: {sorted(dims)}")
     return BagContents(
-        Transitions.concatenate([p.transitions for p in parts]),
+        Transitions.join_sources([p.transitions for p in parts]),
         parts[0].metadata,
         sum(p.messages for p in parts),
         parts[0].storage,

@@ -77,6 +77,21 @@ class Transitions:
         fields = ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")
         return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
 
+    @staticmethod
+    def join_sources(parts: list[Transitions]) -> Transitions:
+        """Transitions of separate sources (bags, datasets) in order, each source but the last
+        ending its final episode: an unflagged last transition is marked truncated, since one
+        source's end is no step into the next. A truncation ends an episode without stopping
+        the TD target's bootstrap (targets read ``terminated`` alone), so the targets are those
+        of each source read alone; episode counts, returns and episode subsets respect the
+        boundary.
+        """
+        joined = Transitions.concatenate(parts)
+        ends = np.cumsum([len(p) for p in parts[:-1]], dtype=np.int64) - 1
+        ends = ends[ends >= 0]  # an empty first source ends nothing
+        joined.truncated[ends] |= ~joined.terminated[ends]
+        return joined
+
     def episode_bounds(self) -> list[tuple[int, int]]:
         """``[start, stop)`` of each episode; a trailing unfinished episode counts as one."""
         ends = np.flatnonzero(self.terminated | self.truncated) + 1

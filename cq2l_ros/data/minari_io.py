@@ -128,8 +128,8 @@ def read_minari(source: str | os.PathLike, obs_dim: int | None = None, n_actions
 
 def read_datasets(sources: list[str | os.PathLike], obs_dim: int | None = None,
                   n_actions: int | None = None) -> BagContents:
-    """Transitions of bags and Minari datasets, in the order given (metadata of the first);
-    only bags: ``read_bags``.
+    """Transitions of bags and Minari datasets, in the order given (metadata of the first),
+    each source's last episode ending with it (``Transitions.join_sources``); only bags: ``read_bags``.
     """
     if not any(map(is_minari_source, sources)):
         return read_bags(sources, obs_dim, n_actions)
@@ -138,7 +138,7 @@ def read_datasets(sources: list[str | os.PathLike], obs_dim: int | None = None,
     dims = {p.transitions.obs_dim for p in parts}
     if len(dims) > 1:
         raise BagError(f"datasets disagree on the observation length: {sorted(dims)}")
-    return BagContents(Transitions.concatenate([p.transitions for p in parts]), parts[0].metadata,
+    return BagContents(Transitions.join_sources([p.transitions for p in parts]), parts[0].metadata,
                        sum(p.messages for p in parts), parts[0].storage)
 
 
