@@ -205,7 +205,7 @@ def load_dataset(args: argparse.Namespace):
         except BagError as err:
             raise CliError(str(err)) from None
         if task is None:
-            task = task_from_args(args, contents.metadata, str(args.bags[0]))
+            task = _task_from_data(args, contents)
             if contents.transitions.obs_dim != task.obs_dim:
                 raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the task "
                                f"{task.name} ({task.obs_dim} inputs)")
@@ -215,6 +215,9 @@ def load_dataset(args: argparse.Namespace):
                                f"{task.name} ({task.n_actions} actions)")
         data = contents.transitions
         described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
+        # The data's own environment, kept in the checkpoint when it is not the task's.
+        data_env = contents.metadata.get("env_id")
+        args.dataset_env_id = data_env if isinstance(data_env, str) and data_env != task.name else None
     args.resolved_task = task
     try:
         if args.episodes is not None:
@@ -233,6 +236,23 @@ def load_dataset(args: argparse.Namespace):
     except ValueError as err:
         raise CliError(str(err)) from None
     return data, task.name, described
+
+
+def _task_from_data(args: argparse.Namespace, contents: Any):
+    """The task of data that came with no task flag, from its metadata; for a Minari dataset of
+    a compatible environment (``minari_io.COMPATIBLE_ENVS``) that environment's, said on stderr;
+    ``CliError`` saying what to pass for one of an environment the package cannot evaluate in.
+    """
+    metadata, source = contents.metadata, str(args.bags[0])
+    env_id = metadata.get("env_id")
+    if contents.storage == "minari" and metadata.get("task") is None and isinstance(env_id, str) \
+            and env_id not in ENVS:
+        raise CliError(f"{source}: a dataset of {env_id}, which cq2l cannot evaluate in (it knows "
+                       f"{', '.join(ENVS)}): pass --env ID of one with the same observations, actions and dynamics, "
+                       "or --obs-dim and --n-actions (or --task FILE) to train without validation episodes")
+    if isinstance(metadata.get("task_note"), str):
+        print(f"cq2l: {source}: {metadata['task_note']}", file=sys.stderr)
+    return task_from_args(args, metadata, source)
 
 
 def _add_dataset_args(parser: argparse.ArgumentParser) -> None:
@@ -420,7 +440,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         extra = f"return {point.mean_return:.1f}" if point is not None and point.mean_return == point.mean_return else ""
         bar.update(done, extra)
 
-    meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner,
+    meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described,
+            "dataset_env_id": getattr(args, "dataset_env_id", None), "learner": args.learner,
             "holdout_fraction": args.holdout if held_out is not None else None}
     earlier = _saved_candidates(out, learner.updates) if args.resume else []
     result = train_offline(
@@ -751,7 +772,8 @@ def cmd_import_minari(args: argparse.Namespace) -> int:
     try:
         contents = read_minari(args.dataset)
         meta = dict(contents.metadata)
-        meta["task"] = _data_task(meta.get("env_id"), contents.transitions.obs_dim, meta.get("n_actions")).to_dict()
+        meta["task"] = meta.get("task") or _data_task(meta.get("env_id"), contents.transitions.obs_dim,
+                                                      meta.get("n_actions")).to_dict()
         write_bag(args.bag, contents.transitions, args.storage, meta, args.rows_per_message)
     except BagError as err:  # includes MinariError
         raise CliError(str(err)) from None
@@ -775,10 +797,11 @@ def _data_task(env_id: Any, obs_dim: int, n_actions: Any):
 def cmd_export_minari(args: argparse.Namespace) -> int:
     """`cq2l export-minari`: a bag as a new local Minari dataset."""
     from cq2l_ros.data.bags import BagError, read_bag
-    from cq2l_ros.data.minari_io import write_minari
+    from cq2l_ros.data.minari_io import new_dataset_folder, write_minari
 
     env_id = args.env
     try:
+        new_dataset_folder(args.dataset)  # a bad or taken id is refused before the bag is read
         contents = read_bag(args.bag, ENVS[env_id].obs_dim if env_id else None)
         env_id = env_id or contents.metadata.get("env_id")
         bag_task = contents.metadata.get("task") if isinstance(contents.metadata.get("task"), dict) else {}
@@ -786,11 +809,17 @@ def cmd_export_minari(args: argparse.Namespace) -> int:
                      or (ENVS[env_id].n_actions if env_id in ENVS else None))
         if n_actions is None:
             raise CliError(f"{args.bag}: the bag names no known environment; pass --env or --actions")
-        dataset = write_minari(contents.transitions, args.dataset, n_actions, env_id)
+        # The bag's name, not its path: a dataset shared elsewhere names no local folder.
+        provenance = {**contents.metadata, "bag": Path(args.bag).name}
+        dataset = write_minari(contents.transitions, args.dataset, n_actions, env_id, provenance,
+                               author=args.author, author_email=args.author_email, code_permalink=args.code_permalink)
     except BagError as err:  # includes MinariError
         raise CliError(str(err)) from None
+    stored = dataset.storage.metadata
     data = {"dataset": dataset.spec.dataset_id, "path": str(dataset.spec.data_path), "env_id": env_id,
-            "episodes": dataset.total_episodes, "steps": dataset.total_steps}
+            "episodes": dataset.total_episodes, "steps": dataset.total_steps,
+            "algorithm_name": stored.get("algorithm_name"), "ref_min_score": stored.get("ref_min_score"),
+            "ref_max_score": stored.get("ref_max_score")}
     _emit(args, data, f"wrote Minari dataset {data['dataset']} ({data['path']}): {data['episodes']} episodes, "
           f"{data['steps']} steps")
     return 0
@@ -798,6 +827,8 @@ def cmd_export_minari(args: argparse.Namespace) -> int:
 
 def _add_interchange_parsers(sub: Any) -> None:
     """The subcommands of this block (export, import-minari, export-minari)."""
+    from cq2l_ros.data.minari_io import DEFAULT_AUTHOR, DEFAULT_AUTHOR_EMAIL, DEFAULT_CODE_PERMALINK
+
     p = sub.add_parser("export", help="write a checkpoint's policy circuits as OpenQASM 3 (plus a sidecar JSON)",
                        description="One OpenQASM 3 program per policy network (FILE, or FILE's stem.<network>.qasm "
                        "when there are several) with the trained angles fixed and the observation as `input float[64]` "
@@ -828,6 +859,11 @@ def _add_interchange_parsers(sub: Any) -> None:
                    "MINARI_DATASETS_PATH (default ~/.minari/datasets)")
     _env_arg(p, None)
     p.add_argument("--actions", type=int, help="number of actions, for a bag of an environment the package does not know")
+    p.add_argument("--author", default=DEFAULT_AUTHOR, help=f"the dataset's author (default {DEFAULT_AUTHOR!r})")
+    p.add_argument("--author-email", default=DEFAULT_AUTHOR_EMAIL,
+                   help=f"the author's contact (default {DEFAULT_AUTHOR_EMAIL})")
+    p.add_argument("--code-permalink", default=DEFAULT_CODE_PERMALINK,
+                   help="link to the versioned code that made the data (default: the package version and its files)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export_minari)
 

@@ -104,7 +104,7 @@ def test_what_a_bag_cannot_hold_is_refused(datasets, tmp_path, capsys):
     with pytest.raises(MinariError, match="row 2's next observation"):
         episode_buffers(rows)
     assert main(["import-minari", "minari:nothing/here-v0", str(tmp_path / "x")]) == 2
-    assert "cannot open as a Minari dataset" in capsys.readouterr().err
+    assert "no local Minari dataset nothing/here-v0" in capsys.readouterr().err
     assert not is_minari_source(tmp_path)
 
 
@@ -113,3 +113,176 @@ def test_info_reads_a_minari_dataset(datasets, capsys):
     assert main(["info", "minari:cartpole/info-v0", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["env_id"] == "CartPole-v0" and info["episodes"] == 3
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    return err
+
+
+def test_an_unfinished_last_episode_is_exported_truncated(datasets, tmp_path):
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.bags import write_bag
+
+    bag = write_bag(tmp_path / "bag", make_transitions(25), metadata={"env_id": "CartPole-v0"})  # 10, 10, 5 open
+    assert main(["export-minari", str(bag), "cartpole/open-v0"]) == 0
+    episodes = episodes_of(minari.load_dataset("cartpole/open-v0"))
+    assert [len(rewards) for _, _, rewards, _, _ in episodes] == [10, 10, 5]
+    *_, terminations, truncations = episodes[-1]
+    assert truncations[-1] and not terminations[-1] and not truncations[:-1].any()
+    assert [t[-1] for *_, t, _ in episodes[:2]] == [True, True]  # the finished ones keep their flags
+    back = read_minari("minari:cartpole/open-v0").transitions
+    assert len(back.episode_bounds()) == 3 and back.truncated[-1]
+
+
+def test_the_bundled_bag_exports_with_its_provenance_and_reference_scores(datasets, capsys):
+    from cq2l_ros.evaluation import evaluate_policy
+    from cq2l_ros.resources import BUNDLED_BAG
+
+    bag = read_bag(BUNDLED_BAG)
+    assert main(["export-minari", str(BUNDLED_BAG), "cartpole/bundled-v0"]) == 0
+    dataset = minari.load_dataset("cartpole/bundled-v0")
+    last = dataset[len(dataset) - 1]
+    start, stop = bag.transitions.episode_bounds()[-1]
+    assert not bag.transitions.truncated[-1] and not bag.transitions.terminated[-1]
+    # the bag's unfinished last episode ends truncated, as Minari's DataCollector would mark it
+    assert len(last.rewards) == stop - start and last.truncations[-1] and not last.terminations[-1]
+    assert not np.any(last.truncations[:-1])
+
+    meta = dataset.storage.metadata
+    assert meta["provenance"]["behavior"] == bag.metadata["behavior"] == "dqn"
+    assert meta["provenance"]["epsilon"] == 0.3 and meta["provenance"]["seed"] == 100
+    assert meta["provenance"]["behavior_config"] == bag.metadata["behavior_config"]
+    assert meta["algorithm_name"] == "dqn, epsilon-greedy (epsilon 0.3)"
+    assert "dqn" in meta["description"] and "seed 100" in meta["description"] and "1989 episodes" in meta["description"]
+    assert meta["author"] == {"cq2l_ros maintainers"} and meta["code_permalink"].startswith("cq2l_ros ")
+    assert meta["ref_max_score"] == 200.0
+    # the minimum reference: the mean of seeded uniform-random episodes, recomputed here another way
+    rng = np.random.default_rng(0)
+    random = evaluate_policy(lambda obs: int(rng.integers(2)), "CartPole-v0", 100, 0, "test")
+    assert meta["ref_min_score"] == pytest.approx(np.mean(random.returns), abs=1e-9)
+    assert 15 < meta["ref_min_score"] < 30  # a random CartPole policy lasts about 22 steps
+    assert minari.get_normalized_score(dataset, np.array([200.0]))[0] == pytest.approx(1.0)
+    assert capsys.readouterr().err == ""  # no warning reminding of a missing field
+
+
+def test_export_names_the_author_and_code_given(datasets, tmp_path):
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.bags import write_bag
+
+    bag = write_bag(tmp_path / "bag", make_transitions(20), metadata={"env_id": "MountainCar-v0"})
+    assert main(["export-minari", str(bag), "car/mine-v0", "--author", "A. Person", "--author-email", "a@b.invalid",
+                 "--code-permalink", "https://example.invalid/code/v1"]) == 0
+    meta = minari.load_dataset("car/mine-v0").storage.metadata
+    assert (meta["author"], meta["author_email"]) == ({"A. Person"}, {"a@b.invalid"})
+    assert meta["code_permalink"] == "https://example.invalid/code/v1"
+    assert meta["algorithm_name"] == "unknown behaviour" and meta["provenance"] == {"env_id": "MountainCar-v0",
+                                                                                      "bag": "bag"}
+    assert meta["ref_max_score"] == -110.0 and meta["ref_min_score"] == pytest.approx(-200.0)  # random never arrives
+
+
+@pytest.mark.parametrize("dataset_id", ["../escape-v0", "cartpole/noversion", "bad id", "/abs/olute-v0",
+                                        "cartpole//double-v0", "minari:../../up-v1"])
+def test_a_bad_export_id_is_refused_before_anything_is_written(datasets, tmp_path, capsys, dataset_id):
+    bag = tmp_path / "bag"
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.bags import write_bag
+
+    write_bag(bag, make_transitions(30), metadata={"env_id": "CartPole-v0"})
+    datasets.mkdir(parents=True, exist_ok=True)
+    before = sorted(p for p in tmp_path.rglob("*") if "bag" not in p.parts)
+    assert main(["export-minari", str(bag), dataset_id]) == 2
+    err = _one_line_error(capsys)
+    assert "expected (namespace/)name-vN" in err and "NoneType" not in err
+    assert sorted(p for p in tmp_path.rglob("*") if "bag" not in p.parts) == before
+    assert minari.list_local_datasets() == {}
+
+
+def test_a_failed_export_leaves_no_folder_behind(datasets, tmp_path, capsys, monkeypatch):
+    from minari.dataset.minari_storage import MinariStorage
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.bags import write_bag
+
+    bag = write_bag(tmp_path / "bag", make_transitions(30), metadata={"env_id": "CartPole-v0"})
+    assert main(["export-minari", str(bag), "kept/first-v0"]) == 0
+
+    def disk_full(self, *args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(MinariStorage, "update_metadata", disk_full)  # after data/ and its files are made
+        for dataset_id in ("kept/second-v0", "fresh/space/third-v0", "alone-v0"):
+            assert main(["export-minari", str(bag), dataset_id]) == 2
+            assert "No space left on device" in _one_line_error(capsys)
+    assert sorted(p.name for p in datasets.iterdir()) == ["kept"]
+    assert sorted(p.name for p in (datasets / "kept").iterdir()) == ["first-v0", "namespace_metadata.json"]
+    assert list(minari.list_local_datasets()) == ["kept/first-v0"]
+    # an existing id is refused, and the dataset there is untouched
+    assert main(["export-minari", str(bag), "kept/first-v0"]) == 2
+    assert "exists already" in _one_line_error(capsys)
+    assert minari.load_dataset("kept/first-v0").total_steps == 30
+
+
+def test_minari_ids_stay_inside_the_datasets_folder(datasets, tmp_path, capsys):
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.minari_io import write_minari
+
+    write_minari(make_transitions(30), "evil-v0", 2, "CartPole-v0")
+    outside = tmp_path / "outside"
+    (datasets / "evil-v0").rename(outside)  # a real dataset, outside the folder
+    for source in ("minari:../outside", f"minari:{outside}", "minari:./../outside-v0", f"minari:{datasets}/../outside"):
+        assert main(["info", source]) == 2
+        assert "not a Minari dataset id; expected (namespace/)name-vN" in _one_line_error(capsys)
+    assert main(["info", str(outside)]) == 0  # named by its folder, a dataset anywhere is read
+    capsys.readouterr()
+    assert main(["train", "minari:cartpole/missing-v0", "--out", str(tmp_path / "run")]) == 2
+    err = _one_line_error(capsys)
+    assert "no local Minari dataset cartpole/missing-v0" in err and "download" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_cartpole_v1_dataset_trains_and_validates_as_cartpole_v0(datasets, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("CQ2L_BACKEND", "numpy")
+    collect("cartpole/long-v0", env_id="CartPole-v1", episodes=3)
+    common = ["--steps", "4", "--eval-every", "1000", "--eval-episodes", "2", "--select", "none", "--quiet", "--json"]
+    capsys.readouterr()
+    assert main(["train", "minari:cartpole/long-v0", "--out", str(tmp_path / "a"), *common]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["env_id"] == "CartPole-v0" and summary["final_mean_return"] is not None
+    assert "trained as CartPole-v0" in captured.err and "500-step time limit" in captured.err
+    checkpoint = Checkpoint.load(tmp_path / "a" / "checkpoint.json")
+    assert checkpoint.metadata["env_id"] == "CartPole-v0"
+    assert checkpoint.metadata["dataset_env_id"] == "CartPole-v1"
+    # a bag imported from it keeps both
+    assert main(["import-minari", "minari:cartpole/long-v0", str(tmp_path / "bag")]) == 0
+    meta = read_bag(tmp_path / "bag").metadata
+    assert meta["env_id"] == "CartPole-v1" and meta["task"]["name"] == "CartPole-v0"
+
+
+def test_a_dataset_of_an_unknown_environment_says_what_to_pass(datasets, tmp_path, capsys, monkeypatch):
+    import gymnasium as gym
+    from gymnasium.envs.registration import EnvSpec
+    from test_bags import make_transitions
+
+    from cq2l_ros.data.minari_io import write_minari
+
+    # a gym id the package does not know (CartPole's physics under another name)
+    monkeypatch.setitem(gym.registry, "Pole-v7", EnvSpec("Pole-v7", gym.spec("CartPole-v0").entry_point,
+                                                         max_episode_steps=100))
+    write_minari(make_transitions(30), "pole/other-v0", 2, "Pole-v7")
+    common = ["--steps", "2", "--eval-every", "1000", "--eval-episodes", "1", "--select", "none", "--quiet", "--json"]
+    capsys.readouterr()
+    assert main(["train", "minari:pole/other-v0", "--out", str(tmp_path / "a"), *common]) == 2
+    err = _one_line_error(capsys)
+    assert "a dataset of Pole-v7" in err and "--env ID" in err and "--obs-dim and --n-actions" in err
+    monkeypatch.setenv("CQ2L_BACKEND", "numpy")
+    assert main(["train", "minari:pole/other-v0", "--env", "CartPole-v0", "--out", str(tmp_path / "b"), *common]) == 0
+    checkpoint = Checkpoint.load(tmp_path / "b" / "checkpoint.json")
+    assert checkpoint.metadata["env_id"] == "CartPole-v0" and checkpoint.metadata["dataset_env_id"] == "Pole-v7"
