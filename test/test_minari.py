@@ -286,3 +286,37 @@ def test_a_dataset_of_an_unknown_environment_says_what_to_pass(datasets, tmp_pat
     assert main(["train", "minari:pole/other-v0", "--env", "CartPole-v0", "--out", str(tmp_path / "b"), *common]) == 0
     checkpoint = Checkpoint.load(tmp_path / "b" / "checkpoint.json")
     assert checkpoint.metadata["env_id"] == "CartPole-v0" and checkpoint.metadata["dataset_env_id"] == "Pole-v7"
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_ID_PARTS = st.sampled_from(["a", "cartpole", "..", ".", "", "/", "//", "-v0", "-v12", "x y", "~", "\\", "é", "_", "-"])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.text(max_size=30), st.lists(_ID_PARTS, max_size=8).map("".join)))
+def test_any_accepted_id_names_a_folder_inside_the_datasets_folder(tmp_path_factory, text):
+    import os
+
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    from cq2l_ros.data.minari_io import dataset_folder
+
+    root = tmp_path_factory.getbasetemp() / "ids"
+    saved = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)  # hypothesis and function-scoped fixtures do not mix
+    try:
+        dataset_id, folder = dataset_folder(text)
+    except MinariError as err:
+        assert "expected (namespace/)name-vN" in str(err) and str(err).isprintable() and len(str(err)) < 400
+        return
+    finally:
+        if saved is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = saved
+    parse_dataset_id(dataset_id)  # Minari's own listing can parse it
+    resolved = os.path.normpath(folder)
+    assert resolved.startswith(str(root) + os.sep) and resolved == str(folder)
+    assert ".." not in folder.relative_to(root).parts

@@ -94,7 +94,8 @@ def dataset_folder(dataset_id: str) -> tuple[str, Path]:
     match = DATASET_ID_RE.fullmatch(text)
     # Minari's namespace pattern lets "a//b" through; an empty part would name another folder.
     if match is None or match.group("version") is None or "" in text.split("/"):
-        raise MinariError(f"{dataset_id}: not a Minari dataset id; expected {ID_FORM}")
+        shown = dataset_id if dataset_id.isprintable() and len(dataset_id) <= 200 else repr(dataset_id[:200])
+        raise MinariError(f"{shown}: not a Minari dataset id; expected {ID_FORM}")
     return text, _datasets_root() / text
 
 
