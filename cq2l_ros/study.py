@@ -1527,9 +1527,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     except (ImportError, ValueError) as err:
         return _bad(str(err))
     if args.list:
+        missing = unavailable_learners(plan)
         for part in parts:
-            n = len(part_runs(plan, part, "", unavailable_learners(plan)))
-            print(f"{part.name}: {n} runs of {part.env.steps} updates")
+            n = len(part_runs(plan, part, "", missing))
+            # A learner that cannot run here is named with its reason, not left as "0 runs".
+            skipped = "".join(f"; {lp.name} skipped: {missing[lp.name]}"
+                              for lp in part.learners(plan) if lp.name in missing)
+            print(f"{part.name}: {n} runs of {part.env.steps} updates{skipped}")
         return 0
     if args.estimate:
         rows = estimate(plan, workdir, args.jobs, log=log)
