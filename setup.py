@@ -5,12 +5,16 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "cq2l_ros"
+BUNDLED_BAG = f"{PACKAGE}.data.bags.cartpole_dqn"
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
-    package_data={PACKAGE: ["data/bags/*/*", "data/bags/*/*.*"]},
+    # The bundled bag's folder is listed as a (data-only) package of its own: a data folder
+    # whose name is an identifier is taken for an unlisted package otherwise, which setuptools
+    # warns about on every build (colcon shows the warning).
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]) + [BUNDLED_BAG],
+    package_data={BUNDLED_BAG: ["*"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
