@@ -305,3 +305,73 @@ def test_reproduce_list_names_a_learner_it_cannot_run_and_why(monkeypatch, capsy
     d3rlpy = [line for line in lines if line.startswith("cartpole/dqn-s3/d3rlpy:")]
     assert d3rlpy == ["cartpole/dqn-s3/d3rlpy: 0 runs of 30000 updates; d3rlpy_cql skipped: "
                       "d3rlpy is not installed: pip install ..."]
+
+
+def _summary(path: str) -> dict[tuple[str, str, str], dict[str, str]]:
+    with open(ROOT / path, encoding="utf-8") as f:
+        return {(r["dataset"], r["learner"], r["rule"]): r for r in csv.DictReader(f)}
+
+
+def _table_after(page: str, header_start: str) -> list[list[str]]:
+    """The body rows (cells, bold and code marks removed) of the table whose header starts so."""
+    lines = (ROOT / page).read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip().replace("**", "").strip("`") for c in line.strip().strip("|").split("|")])
+    return rows
+
+
+def _number(text: str) -> float:
+    return float(text.replace("−", "-"))
+
+
+def _iqm_ci(row: dict[str, str]) -> str:
+    return f"{float(row['iqm']):.1f} [{float(row['ci_low']):.1f}, {float(row['ci_high']):.1f}]"
+
+
+def test_learning_study_headline_table_is_the_committed_summary():
+    rows = _summary("docs/results/summary.csv")
+    table = _table_after("docs/learning.md", "| dataset | choice data | fqe_final IQM")
+    assert len(table) == 15
+    for cells in table:
+        dataset = cells[0]
+        final, default = rows[(dataset, "cq2l", "fqe_final")], rows[(dataset, "cq2l", "default")]
+        assert cells[2] == _iqm_ci(final), dataset
+        assert _number(cells[3]) == pytest.approx(float(final["goal_seed_fraction"])), dataset
+        if not dataset.endswith("/random"):
+            assert cells[4] == ("yes" if final["goal_met"] == "True" else "no"), dataset
+        assert cells[5] == _iqm_ci(default), dataset
+        assert _number(cells[6]) == pytest.approx(float(default["goal_seed_fraction"])), dataset
+        for cell, rule in ((cells[7], "fqe"), (cells[8], "oracle")):
+            assert _number(cell) == pytest.approx(float(rows[(dataset, "cq2l", rule)]["iqm"]), abs=0.051), (dataset, rule)
+        assert _number(cells[9]) == pytest.approx(float(final["hindsight_iqm"]), abs=0.051), dataset
+
+
+ABLATION_COLUMNS = {"CQ2L": "cq2l", "CQ2L/D": "cq2l_d", "CQ2L/C": "cq2l_c", "VQ-DQN": "vqdqn",
+                    "CQL, MLP 4-5-5-2": "cql_mlp", "single-qubit CQ2L": "cq2l_single", "BC": "bc",
+                    "d3rlpy DiscreteCQL": "d3rlpy_cql"}
+
+
+@pytest.mark.parametrize("summary, header", [
+    ("docs/results/batch-16/summary.csv", "| dataset | CQ2L | CQ2L/D | CQ2L/C | VQ-DQN | CQL, MLP 4-5-5-2 | BC |"),
+    ("docs/results/summary.csv", "| dataset | CQ2L | CQ2L/D | CQ2L/C | VQ-DQN | CQL, MLP 4-5-5-2 | single-qubit"),
+])
+def test_learning_study_ablation_tables_are_the_committed_summaries(summary, header):
+    rows = _summary(summary)
+    lines = (ROOT / "docs/learning.md").read_text(encoding="utf-8").splitlines()
+    names = [c.strip() for c in next(line for line in lines if line.startswith(header)).strip("|").split("|")][1:]
+    checked = 0
+    for cells in _table_after("docs/learning.md", header):
+        dataset = cells[0]
+        for name, cell in zip(names, cells[1:]):
+            row = rows.get((dataset, ABLATION_COLUMNS[name], "fqe_final"))
+            assert (row is None) == (cell == ""), (dataset, name, cell)
+            if row is not None:
+                iqm, share = cell.rstrip(")").split(" (")
+                assert _number(iqm) == pytest.approx(float(row["iqm"]), abs=0.051), (dataset, name)
+                assert _number(share) == pytest.approx(float(row["goal_seed_fraction"])), (dataset, name)
+                checked += 1
+    assert checked >= 12
