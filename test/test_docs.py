@@ -292,6 +292,9 @@ def test_readme_results_table_is_read_from_the_committed_results():
         assert float(cells[2]) == pytest.approx(float(row["goal_seed_fraction"])), dataset
         if not dataset.endswith("/random"):
             assert cells[3] == ("yes" if row["goal_met"] == "True" else "no"), dataset
+    goal_sets = [r for d, r in rows.items() if not d.endswith("/random")]
+    met = sum(r["goal_met"] == "True" for r in goal_sets)
+    assert f"meets the goal on {met} of the {len(goal_sets)} non-random datasets" in text
 
 
 def test_reproduce_list_names_a_learner_it_cannot_run_and_why(monkeypatch, capsys):
