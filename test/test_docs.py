@@ -181,7 +181,7 @@ def test_readme_is_read_in_five_minutes():
     assert len(lines) <= 300, f"README.md has {len(lines)} lines"
 
 
-WORDS_THAT_POINT_NOWHERE = re.compile(r"\b([Dd]esign card|DESIGN\.md|[Ii]ssue \d+|the issue|this machine|[Hh]ere)\b")
+WORDS_THAT_POINT_NOWHERE = re.compile(r"\b([Dd]esign card|DESIGN\.md|[Ii]ssues?\b|this machine|[Ss]essions?|[Hh]ere)\b")
 
 
 def test_no_page_speaks_of_what_a_reader_cannot_follow():
