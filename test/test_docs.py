@@ -252,8 +252,14 @@ def test_node_tables_list_every_parameter_with_its_default_and_liveness():
             assert (" live |" in row) == param.live, row
 
 
+#: The services rclpy gives every node (parameters, type description, logger levels).
+RCLPY_SERVICES = {"describe_parameters", "get_parameter_types", "get_parameters", "list_parameters",
+                  "set_parameters", "set_parameters_atomically", "get_type_description",
+                  "get_logger_levels", "set_logger_levels"}
+
+
 def test_node_topics_are_the_ones_a_started_node_has(graph):
-    """The always-present topics of the tables are the publishers and subscriptions of started nodes."""
+    """The tables' topics are the publishers and subscriptions of started nodes, and no node has services of its own."""
     from cq2l_ros.nodes import docs
 
     for name, kwargs in (("policy_node", {}), ("gym_bridge_node", {}), ("trainer_node", {})):
@@ -266,6 +272,8 @@ def test_node_topics_are_the_ones_a_started_node_has(graph):
         for topic in always_or_default:
             seen = subscribed if topic.direction == "sub" else published
             assert topic.name.lstrip("/") in seen, (name, topic.name, sorted(seen))
+        services = {n.rsplit("/", 1)[-1] for n, _ in node.get_service_names_and_types_by_node(name, "/")}
+        assert services <= RCLPY_SERVICES, (name, sorted(services - RCLPY_SERVICES))  # "none of their own"
         rclpy_own = {"parameter_events", "rosout"}
         documented = {t.name.lstrip("/") for t in topics}
         assert (subscribed | published) - rclpy_own <= documented, (name, sorted((subscribed | published) - documented))

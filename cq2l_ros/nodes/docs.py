@@ -134,7 +134,7 @@ def node_tables(with_descriptions: bool) -> str:
         doc = sys.modules[cls.__module__].__doc__ or ""
         summary = doc.split("\n\n")[0].partition(": ")[2].replace("\n", " ").strip()
         lines += [f"#### {name}: {summary}", ""]
-        lines += ["| topic | | type | QoS | when |", "|---|---|---|---|---|"]
+        lines += ["| topic | in/out | type | QoS | when |", "|---|---|---|---|---|"]
         for topic in topics:
             arrow = "in" if topic.direction == "sub" else "out"
             name_cell = topic.name if topic.name.startswith(("the ", "each ")) else f"`{topic.name}`"
@@ -162,7 +162,7 @@ Generated from the nodes' parameter tables by `python -m cq2l_ros.nodes.docs` (t
 the nodes declare and `<node> --help` prints). Topic names are relative: in the root namespace
 they resolve as shown, and namespaces and remapping work. **live** parameters take effect on
 `ros2 param set`; every other parameter is read-only and a set is refused with a reason.
-`in` is a subscription, `out` a publisher. Every node also takes rclpy's `use_sim_time`.
+`in`: a subscription, `out`: a publisher. Every node also takes rclpy's `use_sim_time`.
 
 """
 
