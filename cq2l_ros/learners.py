@@ -27,7 +27,7 @@ from cq2l_ros.checkpoint import Checkpoint
 from cq2l_ros.data.dataset import Transitions
 from cq2l_ros.optim import Adam
 from cq2l_ros.qfunctions import QFunction, build_qfunction, make_qfunction
-from cq2l_ros.task import TaskSpec, preset, scale_from_data
+from cq2l_ros.task import MAX_LAYERS, TaskSpec, preset, scale_from_data
 
 
 def default_learning_rates() -> dict[str, float]:
@@ -37,6 +37,18 @@ def default_learning_rates() -> dict[str, float]:
 
 #: Field metadata key of the settings that ``cq2l train`` and ``trainer_node`` expose.
 SETTING = "cq2l_setting"
+#: Largest conservative weight: its gradient (alpha times O(1) terms) stays far from float
+#: overflow, which a weight like 1e300 reaches in one update (non-finite Q-values, no checkpoint).
+MAX_ALPHA = 100.0
+#: Largest Huber threshold (beyond it the loss is the squared error for any TD error seen).
+MAX_HUBER_DELTA = 1e3
+#: Largest batch: one update of the 5-layer CartPole circuit takes about 0.2 s at this size, and
+#: trainer_node's executor serves nothing during an update.
+MAX_BATCH_SIZE = 4096
+#: Largest count of updates between target-network copies.
+MAX_TARGET_INTERVAL = 10**9
+#: Largest seed (numpy takes any; a 32-bit one is what users pass).
+MAX_SEED = 2**32 - 1
 
 
 @dataclass(frozen=True)
@@ -85,19 +97,20 @@ class LearnerConfig:
     task: dict[str, Any] | None = None  # TaskSpec.to_dict() of the task; None: the preset of env_id
     qfunction: str = "quantum"  # quantum | single_qubit | mlp (set by the learner preset)
     n_layers: int | None = _setting(None, "circuit layers (default: the environment's, 5)", kind=int, minimum=1,
-                                    flag="--layers")
+                                    maximum=MAX_LAYERS, flag="--layers")
     encoding: str = _setting("linear", "circuit input encoding: RX(lam*s) (the paper's runs) or RX(arctan(lam*s)) (Eq. 5)",
                              choices=("linear", "arctan"))
     double_q: bool = True  # set by the learner preset
     objective: str = "q_learning"  # q_learning | behavior_cloning (set by the learner preset)
-    alpha: float = _setting(0.25, "conservative penalty weight (chosen by the README's sweep); 0 disables it", minimum=0.0)
+    alpha: float = _setting(0.25, "conservative penalty weight (chosen by the README's sweep); 0 disables it", minimum=0.0,
+                            maximum=MAX_ALPHA)
     gamma: float = _setting(0.99, "discount", minimum=0.0, maximum=1.0)
     # 32, not the paper's 16: chosen by the protocol on validation episodes (scripts/stabilise.py,
     # docs/results/stabilise.csv); 16 left half of CartPole's seeds short of 190 on one dataset.
-    batch_size: int = _setting(32, "transitions per update (the paper: 16)", minimum=1)
-    huber_delta: float = _setting(1.0, "Huber loss threshold of the TD error", minimum=0.0)
+    batch_size: int = _setting(32, "transitions per update (the paper: 16)", minimum=1, maximum=MAX_BATCH_SIZE)
+    huber_delta: float = _setting(1.0, "Huber loss threshold of the TD error", minimum=0.0, maximum=MAX_HUBER_DELTA)
     target_update_interval: int = _setting(100, "updates between target-network copies (only without double Q)",
-                                           minimum=1)
+                                           minimum=1, maximum=MAX_TARGET_INTERVAL)
     mlp_hidden: tuple[int, ...] = (5, 5)  # only for qfunction="mlp"
     # Linear decay (the README's results) gives steadier final policies than the paper's
     # constant rates. It ends at schedule_steps, which is the run's length: cq2l train --steps,
@@ -112,7 +125,7 @@ class LearnerConfig:
     lambda_init: str = _setting("one", "initial input scaling: 1 (the paper) or 1/std of each input over the data",
                                 choices=("one", "data"))
     learning_rates: dict[str, float] = field(default_factory=default_learning_rates)
-    seed: int = _setting(0, "seed of initialisation and sampling", minimum=0)
+    seed: int = _setting(0, "seed of initialisation and sampling", minimum=0, maximum=MAX_SEED)
 
     def __post_init__(self) -> None:
         for setting in settings():

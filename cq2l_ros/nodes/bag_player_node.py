@@ -20,7 +20,20 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray
 
 from cq2l_ros.data.bags import BagError, iter_bag_messages, scan_bag
-from cq2l_ros.nodes.common import TRANSITIONS_QOS, TRANSITIONS_TOPIC, Param, RCLError, declare_parameters, run
+from cq2l_ros.nodes.common import (
+    TRANSITIONS_QOS,
+    TRANSITIONS_TOPIC,
+    Param,
+    RCLError,
+    ThrottledLog,
+    declare_parameters,
+    run,
+)
+
+#: Fastest paced rate (messages per second); faster than this, rate 0 (as fast as taken) is the mode.
+MAX_RATE = 100_000.0
+#: Most messages per tick at rate 0 (one tick publishes them without yielding to the executor).
+MAX_CHUNK = 10_000
 
 
 class BagPlayerNode(Node):
@@ -28,17 +41,19 @@ class BagPlayerNode(Node):
 
     PARAMETERS = (
         Param("bag", "", "bag folder or .mcap/.db3 file to play (required)"),
-        Param("rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0, live=True,
-              attribute="rate", on_change=lambda node, _rate: node.start_timer()),
-        Param("chunk", 50, "messages per timer tick when rate = 0", minimum=1, live=True, attribute="chunk"),
-        Param("wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0, live=True,
+        Param("rate", 0.0, "messages per second (0: as fast as subscribers take them)", minimum=0.0,
+              maximum=MAX_RATE, live=True, attribute="rate", on_change=lambda node, _rate: node.start_timer()),
+        Param("chunk", 50, "messages per timer tick when rate = 0", minimum=1, maximum=MAX_CHUNK, live=True,
+              attribute="chunk"),
+        Param("wait_for_subscribers", 1, "subscribers to wait for before playing", minimum=0, maximum=1000, live=True,
               attribute="wait_for"),
-        Param("ack_timeout", 60.0, "seconds to wait for the final acknowledgements", minimum=0.1, live=True,
-              attribute="ack_timeout"),
+        Param("ack_timeout", 60.0, "seconds to wait for the final acknowledgements (the executor waits)", minimum=0.1,
+              maximum=600.0, live=True, attribute="ack_timeout"),
     )
 
     def __init__(self, **kwargs) -> None:
         super().__init__("bag_player_node", **kwargs)
+        self.log = ThrottledLog(self.get_logger())
         bag = declare_parameters(self, self.PARAMETERS)["bag"]
         if not bag:
             raise ValueError("parameter bag: a bag is required")
@@ -74,7 +89,7 @@ class BagPlayerNode(Node):
         """Wait for subscribers, then publish (paced or in acknowledged chunks)."""
         if self.sent == 0 and self.started == 0.0:
             if self.pub.get_subscription_count() < self.wait_for:
-                self.get_logger().info("waiting for subscribers", throttle_duration_sec=5.0)
+                self.log.info("waiting", "waiting for subscribers")
                 return
             self.started = time.perf_counter()
         end = self.sent + 1 if self.rate > 0 else min(self.total_messages, self.sent + self.chunk)

@@ -41,13 +41,16 @@ from cq2l_ros.nodes.common import (
     DIAGNOSTICS_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
+    WARN_THROTTLE,
     Param,
+    ThrottledLog,
     declare_parameters,
     diagnostic_array,
     run,
 )
 from cq2l_ros.nodes.robot_io import message_type
 from cq2l_ros.robot.bags import TypedBagWriter
+from cq2l_ros.task import MAX_ACTIONS, MAX_OBS_DIM
 
 
 def rosbags_qos(profile):
@@ -69,6 +72,8 @@ def rosbags_qos(profile):
 GRAPH_POLL_PERIOD = 0.05
 #: History of each typed subscription: slack for a burst while the writer is busy.
 RECORD_DEPTH = 1000
+#: Largest ``max_messages`` (a bag of about a day at 10 kHz).
+MAX_MESSAGES = 10**9
 
 
 def recording_qos(offered: list[QoSProfile]) -> QoSProfile:
@@ -112,19 +117,20 @@ class BagRecorderNode(Node):
               "'cmd:std_msgs/msg/Float64']\"); empty: cq2l/transitions, validated",
               attribute="topic_entries"),
         Param("max_messages", 0, "stop after this many messages (0: until shut down); a value already "
-              "reached stops at the next message", minimum=0, live=True, attribute="max_messages"),
+              "reached stops at the next message", minimum=0, maximum=MAX_MESSAGES, live=True, attribute="max_messages"),
         Param("obs_dim", 0, "observation length: enforced on transitions (0: from the first message); with "
-              "n_actions, the task written into the bag metadata", minimum=0, attribute="obs_dim"),
+              "n_actions, the task written into the bag metadata", minimum=0, maximum=MAX_OBS_DIM, attribute="obs_dim"),
         Param("n_actions", 0, "number of actions of the task written into the bag metadata (with obs_dim; "
-              "0: none)", minimum=0, attribute="n_actions"),
+              "0: none)", minimum=0, maximum=MAX_ACTIONS, attribute="n_actions"),
         Param("task_file", "", "task YAML written into the bag metadata (instead of obs_dim and n_actions)",
               attribute="task_file"),
-        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
-              attribute="warn_period"),
+        WARN_THROTTLE,
     )
 
     def __init__(self, **kwargs) -> None:
         super().__init__("bag_recorder_node", **kwargs)
+        #: Repeated warnings, at most one per kind per ``warn_throttle``.
+        self.log = ThrottledLog(self.get_logger(), lambda: self.warn_period)
         declare_parameters(self, self.PARAMETERS)
         if not self.output:
             raise ValueError("parameter output: a bag folder is required")
@@ -195,7 +201,7 @@ class BagRecorderNode(Node):
             self.obs_dim = self.obs_dim or (rows.shape[1] - 4) // 2
         except CodecError as err:
             self.rejected += 1
-            self.get_logger().warning(f"message not recorded: {err}", throttle_duration_sec=self.warn_period)
+            self.log.warning("not recorded", f"message not recorded: {err}")
             return
         if self.writer is None:
             try:
@@ -276,8 +282,7 @@ class BagRecorderNode(Node):
                                    f"{qos.durability.name.lower()})")
         waiting = [t for t in self.wanted if t not in self.subscribed]
         if waiting:
-            self.get_logger().info(f"waiting for a publisher of {', '.join(waiting)}",
-                                   throttle_duration_sec=self.warn_period)
+            self.log.info("waiting", f"waiting for a publisher of {', '.join(waiting)}")
 
     def _recorder(self, topic: str):
         def record(raw: bytes) -> None:

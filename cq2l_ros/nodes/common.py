@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import textwrap
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -72,19 +73,60 @@ def bounds_text(low: float | None, high: float | None) -> str:
                                     f"<= {high}" if high not in (None, math.inf) else "") if b)
 
 
+#: The longest reason a refused parameter set or a failed load is reported with (a hostile
+#: value's error can carry its whole expanded text).
+MAX_REASON_CHARS = 300
+
+
+def one_line(err: BaseException) -> str:
+    """``err`` as one short line: its first line, at most ``MAX_REASON_CHARS`` characters, with
+    its type named unless it is a ``ValueError`` (the package's own one-line errors).
+    """
+    lines = str(err).strip().splitlines()
+    text = lines[0] if lines else ""
+    if not isinstance(err, ValueError) or not text:
+        text = f"{type(err).__name__}: {text}" if text else type(err).__name__
+    return text if len(text) <= MAX_REASON_CHARS else text[: MAX_REASON_CHARS - 3] + "..."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _of_type(kind: Parameter.Type, value: Any) -> bool:
+    """Whether ``value`` is of the parameter type ``kind`` (as rclpy, without dynamic typing, requires)."""
+    if kind == Parameter.Type.BOOL:
+        return isinstance(value, bool)
+    if kind == Parameter.Type.INTEGER:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == Parameter.Type.DOUBLE:
+        return isinstance(value, float)
+    if kind == Parameter.Type.STRING:
+        return isinstance(value, str)
+    if kind == Parameter.Type.STRING_ARRAY:
+        return isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+    return True  # types no table of the package declares
+
+
 @dataclass(frozen=True)
 class Param:
     """One node parameter: the single source of its declaration, its validation and its ``--help`` line.
 
     ``live`` parameters take effect on ``ros2 param set``: the value is checked (type and
-    range by rclpy from the descriptor, ``choices`` and ``convert`` here), then stored in the
-    node attribute ``attribute`` (if given) and handed to ``on_change(node, value)`` (if
-    given). Every other parameter is declared read-only, so a set is refused with a reason.
-    ``convert`` turns the raw value into the one used (e.g. a noise string into a model) and
-    raises ``ValueError`` with a reason to refuse it; it runs at start and on every set.
-    ``validate(node, value)`` checks a converted value against the running node (e.g. that a
-    new robot mapping fits the served model) and raises ``ValueError`` to refuse it; it runs on
-    every set, not at start (where the node is still being built).
+    range by rclpy from the descriptor and again here, ``choices`` and ``convert`` here), then
+    stored in the node attribute ``attribute`` (if given) and handed to ``on_change(node,
+    value)`` (if given). Every other parameter is declared read-only, so a set is refused with
+    a reason. Every number has a ``minimum`` and a ``maximum`` (NaN is always refused; an
+    infinity only where a bound is one), so no value can stall or overflow the node.
+    ``admit(node, value)`` checks a raw value against the running node before ``convert``
+    reads anything (e.g. a switch of interface, refused before a file is opened); it runs on
+    every set, not at start. ``convert`` turns the raw value into the one used (e.g. a noise
+    string into a model) and raises ``ValueError`` with a reason to refuse it; it runs at start
+    and on every set. ``validate(node, value)`` checks a converted value against the running
+    node (e.g. that a new robot mapping fits the served model) and raises ``ValueError`` to
+    refuse it; it runs on every set, not at start (where the node is still being built). Any
+    other exception from these is a refusal too, with its one-line reason: a hostile value
+    must never end the node.
     """
 
     name: str
@@ -98,10 +140,14 @@ class Param:
     convert: Callable[[Any], Any] | None = None
     on_change: Callable[[Any, Any], None] | None = None
     validate: Callable[[Any, Any], None] | None = None
+    admit: Callable[[Any, Any], None] | None = None
 
     def __post_init__(self) -> None:
         if self.live and self.attribute is None and self.on_change is None:
             raise TypeError(f"live parameter {self.name} needs an attribute or an on_change to take effect")
+        if _is_number(self.default) and (self.minimum is None or self.maximum is None
+                                         or not math.isfinite(self.minimum)):
+            raise TypeError(f"numeric parameter {self.name} needs a finite minimum and a maximum")
 
     @property
     def type(self) -> Parameter.Type:
@@ -111,15 +157,25 @@ class Param:
         return Parameter.Type.from_parameter_value(self.default)
 
     def check(self, value: Any) -> Any:
-        """The value to use, after the checks rclpy's descriptor does not make; ``ValueError`` if refused."""
+        """The value to use, after the checks of this table (range, choices, ``convert``);
+        ``ValueError`` with a one-line reason if refused, whatever ``convert`` raised.
+        """
+        kind = self.type
+        if not _of_type(kind, value):
+            raise ValueError(f"parameter {self.name}: must be {_TYPE_NAMES.get(kind, kind.name)}, got {value!r}")
+        if _is_number(value):
+            # rclpy accepts values within a relative 1e-6 of a bound: the range is checked here
+            # too, exactly, and NaN (which compares false with any bound) explicitly.
+            if value != value or not self.minimum <= value <= self.maximum:
+                raise ValueError(f"parameter {self.name}: must be {self.range_text()}, got {value!r}")
         if self.choices and value not in self.choices:
             raise ValueError(f"parameter {self.name}: must be one of {', '.join(self.choices)}, got {value!r}")
         if self.convert is None:
             return value
         try:
             return self.convert(value)
-        except ValueError as err:
-            raise ValueError(f"parameter {self.name}: {err}") from None
+        except Exception as err:  # noqa: BLE001 - a hostile value (deep YAML, a device) is refused, not fatal
+            raise ValueError(f"parameter {self.name}: {one_line(err)}") from None
 
     def range_text(self) -> str:
         """The allowed values in words ('' if any value of the type is)."""
@@ -145,6 +201,80 @@ class Param:
                 to_value=float(high if high is not None else 1e300), step=0.0,
             )]
         return descriptor
+
+
+#: How long a repeated warning of one kind is held back unless the node says otherwise.
+DEFAULT_WARN_PERIOD = 5.0
+#: The longest a node may hold back a repeated warning (an hour).
+MAX_WARN_PERIOD = 3600.0
+#: ``warn_throttle``, the same in every node that warns about what it receives.
+WARN_THROTTLE = Param("warn_throttle", DEFAULT_WARN_PERIOD, "seconds between repeated warnings of one kind "
+                      "(0: every one)", minimum=0.0, maximum=MAX_WARN_PERIOD, live=True, attribute="warn_period")
+
+
+def log_line(logger: Any, severity: str, text: str) -> None:
+    """``text`` through ``logger`` at ``severity`` ("info", "warning" or "error"); a logging call
+    that fails writes the line to stderr instead, so logging can never end a callback.
+
+    Each severity is called from its own line: rclpy keeps one context per calling line and
+    refuses a change of severity at one.
+    """
+    try:
+        if severity == "error":
+            logger.error(text)
+        elif severity == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
+    except Exception as err:  # noqa: BLE001 - e.g. the context shut down under the logger
+        try:
+            print(f"[{severity.upper()}] {text} (logger failed: {type(err).__name__})", file=sys.stderr)
+        except Exception:  # noqa: BLE001, S110 - stderr closed: nothing left to tell
+            pass
+
+
+class ThrottledLog:
+    """Warnings and errors held back per ``key``: at most one per ``period()`` seconds (the
+    period read at each call, so a live ``warn_throttle`` takes effect at once), on the
+    monotonic clock; the next one that goes out says how many were held back.
+
+    rclpy's own ``throttle_duration_sec`` keeps the first duration of each calling line and
+    raises ``ValueError`` once it changes, inside whatever callback logs next; this calls the
+    logger with no filter arguments (``log_line``), so it never raises.
+    """
+
+    def __init__(self, logger: Any, period: Callable[[], float] | float = DEFAULT_WARN_PERIOD) -> None:
+        self.logger = logger
+        self._period = period if callable(period) else (lambda: period)
+        self._last: dict[str, float] = {}  # key -> when its last line went out
+        self._held: dict[str, int] = {}  # key -> lines held back since
+
+    def warning(self, key: str, text: str) -> bool:
+        """Log ``text`` as a warning unless one of ``key`` went out within the period; whether it did."""
+        return self._log("warning", key, text)
+
+    def error(self, key: str, text: str) -> bool:
+        """Log ``text`` as an error unless one of ``key`` went out within the period; whether it did."""
+        return self._log("error", key, text)
+
+    def info(self, key: str, text: str) -> bool:
+        """Log ``text`` as information unless one of ``key`` went out within the period; whether it did."""
+        return self._log("info", key, text)
+
+    def _log(self, severity: str, key: str, text: str) -> bool:
+        now = time.monotonic()
+        last = self._last.get(key)
+        try:
+            period = float(self._period())
+        except Exception:  # noqa: BLE001 - the node is still being built: its attribute is not there yet
+            period = DEFAULT_WARN_PERIOD
+        if last is not None and now - last < period:
+            self._held[key] = self._held.get(key, 0) + 1
+            return False
+        held = self._held.pop(key, 0)
+        self._last[key] = now
+        log_line(self.logger, severity, f"{text} ({held} more held back)" if held else text)
+        return True
 
 
 #: Parameters rclpy declares and manages itself (it applies use_sim_time on a set).
@@ -181,31 +311,51 @@ def declare_parameters(node: Node, specs: Sequence[Param], defaults: dict[str, A
 
 
 def _on_set_parameters(node: Node, table: dict[str, Param], params: list[Parameter]) -> SetParametersResult:
-    """Refuse a set that is not live or not valid, naming why; else apply all of it (all or nothing)."""
+    """Refuse a set that is not live or not valid, naming why; else apply all of it (all or nothing).
+
+    Whatever a check or a change raises is a refusal with a one-line reason (logged once),
+    never an exception in the executor, which would end the node.
+    """
     accepted = []
     for param in params:
         if not node.has_parameter(param.name) or param.name in RCLPY_PARAMETERS:
             continue  # being declared (checked by declare_parameters), or rclpy's own
         spec = table.get(param.name)
         if spec is None or not spec.live:
-            return SetParametersResult(successful=False, reason=f"parameter {param.name} is read-only: fixed at start")
+            return _refuse(node, f"parameter {param.name} is read-only: fixed at start")
         try:
+            if spec.admit is not None:
+                spec.admit(node, param.value)
             value = spec.check(param.value)
             if spec.validate is not None:
                 spec.validate(node, value)
-        except ValueError as err:
-            reason = str(err)
+        except Exception as err:  # noqa: BLE001 - any failure of a check refuses the value
+            reason = one_line(err)
             if not reason.startswith(f"parameter {spec.name}: "):
                 reason = f"parameter {spec.name}: {reason}"
-            return SetParametersResult(successful=False, reason=reason)
+            return _refuse(node, reason)
         accepted.append((spec, value, param.value))
     for spec, value, given in accepted:
-        if spec.attribute is not None:
-            setattr(node, spec.attribute, value)
-        if spec.on_change is not None:
-            spec.on_change(node, value)
-        node.get_logger().info(f"parameter {spec.name} set to {given!r}")  # as given, not as converted
+        previous = getattr(node, spec.attribute, None) if spec.attribute is not None else None
+        try:
+            if spec.attribute is not None:
+                setattr(node, spec.attribute, value)
+            if spec.on_change is not None:
+                spec.on_change(node, value)
+        except Exception as err:  # noqa: BLE001 - a change that fails leaves the node as it was
+            if spec.attribute is not None:
+                setattr(node, spec.attribute, previous)
+            return _refuse(node, f"parameter {spec.name}: not applied ({one_line(err)})")
+        log_line(node.get_logger(), "info", f"parameter {spec.name} set to {given!r}")  # as given, not as converted
     return SetParametersResult(successful=True)
+
+
+def _refuse(node: Node, reason: str) -> SetParametersResult:
+    """A refused set: counted and kept on the node (``parameters_refused``, ``last_refusal``), logged, returned."""
+    node.parameters_refused = getattr(node, "parameters_refused", 0) + 1
+    node.last_refusal = reason
+    log_line(node.get_logger(), "warning", f"refused: {reason}")
+    return SetParametersResult(successful=False, reason=reason)
 
 
 #: How a parameter type is named in errors.

@@ -90,7 +90,9 @@ from cq2l_ros.nodes.common import (
     OBSERVATION_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
+    WARN_THROTTLE,
     Param,
+    ThrottledLog,
     declare_parameters,
     diagnostic_array,
     float_array_msg,
@@ -102,6 +104,8 @@ MODES = ("greedy", "random", "epsilon")
 INTERFACES = ("lockstep", "robot")
 #: Robot mode's command types: each carries the command in ``data`` or ``linear.x``.
 COMMAND_TYPES = ("std_msgs/msg/Float64", "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
+#: Longest wait for an answer (``timeout``, ``grace``) or for a first one (``startup_timeout``).
+MAX_WAIT = 3600.0
 JOINT_STATES_TOPIC = "joint_states"
 COMMAND_TOPIC = "cmd"
 EPISODE_TOPIC = "episode"
@@ -155,10 +159,12 @@ class GymBridgeNode(Node):
               attribute="mode"),
         Param("epsilon", 0.1, "random-action probability in epsilon mode", minimum=0.0, maximum=1.0, live=True,
               attribute="epsilon"),
-        Param("timeout", 1.0, "seconds after which an answer counts as late", minimum=0.001, attribute="timeout"),
+        Param("timeout", 1.0, "seconds after which an answer counts as late", minimum=0.001, maximum=MAX_WAIT,
+              attribute="timeout"),
         Param("grace", 1.0, "further seconds a late answer is waited for before the observation is re-sent; "
-              "also the quiet time that settles a re-sent one", minimum=0.001, attribute="grace"),
-        Param("startup_timeout", 60.0, "seconds to wait for a first answer", minimum=0.1, attribute="startup_timeout"),
+              "also the quiet time that settles a re-sent one", minimum=0.001, maximum=MAX_WAIT, attribute="grace"),
+        Param("startup_timeout", 60.0, "seconds to wait for a first answer", minimum=0.1, maximum=MAX_WAIT,
+              attribute="startup_timeout"),
         Param("seed", 0, "seed of the episodes (validation reset seeds) and of random actions", minimum=0,
               maximum=protocol.MAX_RUN_SEEDS - 1),
         Param("publish_transitions", True, "publish transitions on cq2l/transitions", attribute="publish_transitions"),
@@ -171,12 +177,13 @@ class GymBridgeNode(Node):
               minimum=0.0, maximum=100_000.0, attribute="rate_hz"),
         Param("command_type", COMMAND_TYPES[0], f"robot interface: type of the cmd topic, one of "
               f"{', '.join(COMMAND_TYPES)}", choices=COMMAND_TYPES, attribute="command_type"),
-        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
-              attribute="warn_period"),
+        WARN_THROTTLE,
     )
 
     def __init__(self, **kwargs) -> None:
         super().__init__("gym_bridge_node", **kwargs)
+        #: Repeated warnings, at most one per kind per ``warn_throttle``.
+        self.log = ThrottledLog(self.get_logger(), lambda: self.warn_period)
         values = declare_parameters(self, self.PARAMETERS)
         env_id, seed = values["env_id"], values["seed"]
         if env_id not in ENVS:
@@ -283,16 +290,15 @@ class GymBridgeNode(Node):
         if self.state == "settling":
             if self.answers > 1:  # a policy that just came up answers the start-up copies at once
                 self.discarded += 1
-                self.get_logger().warning(
-                    f"discarded an answer to an observation already re-sent and answered: an answer took longer "
-                    f"than timeout + grace ({self.timeout + self.grace:g}s)", throttle_duration_sec=self.warn_period)
+                self.log.warning("discarded", f"discarded an answer to an observation already re-sent and answered: "
+                                 f"an answer took longer than timeout + grace ({self.timeout + self.grace:g}s)")
             if self.copies_answered >= self.copies:
                 self._send(new=True)
             return
         self.answered_any = True
         action = int(msg.data)
         if not 0 <= action < self.spec.n_actions:
-            self.get_logger().warning(f"action {action} out of range; counted as missing", throttle_duration_sec=self.warn_period)
+            self.log.warning("action out of range", f"action {action} out of range; counted as missing")
             self.missing += 1
             self._send(new=False)  # the copy in flight is answered: a new copy is the only one
             return
@@ -336,9 +342,8 @@ class GymBridgeNode(Node):
             return
         if self.answered_any:  # before the first answer the policy is not there yet
             self.missing += 1
-            self.get_logger().warning(
-                f"no action within timeout + grace ({self.timeout + self.grace:g}s); re-sending "
-                f"(missing: {self.missing})", throttle_duration_sec=self.warn_period)
+            self.log.warning("missing", f"no action within timeout + grace ({self.timeout + self.grace:g}s); "
+                             f"re-sending (missing: {self.missing})")
         self._send(new=False)
 
     # ---- robot interface ---------------------------------------------------------------------
@@ -390,7 +395,7 @@ class GymBridgeNode(Node):
         value = float(msg.data) if hasattr(msg, "data") else float(twist.linear.x)
         if not math.isfinite(value):
             self.rejected_commands += 1
-            self.get_logger().warning(f"command {value} ignored: not finite", throttle_duration_sec=self.warn_period)
+            self.log.warning("command not finite", f"command {value} ignored: not finite")
             return
         answered = stamp_of(msg)
         answered = answered if answered is not None else self.state_stamp_ns

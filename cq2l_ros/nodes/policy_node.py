@@ -61,8 +61,10 @@ from cq2l_ros.nodes.common import (
     OBSERVATION_QOS,
     OBSERVATION_TOPIC,
     Q_VALUES_TOPIC,
+    WARN_THROTTLE,
     Param,
     RCLError,
+    ThrottledLog,
     declare_parameters,
     diagnostic_array,
     run,
@@ -85,6 +87,12 @@ REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed"
 SAFE_REASONS = ("stale", "no_model", "disagreement", "non_finite")
 #: Q-values beyond this are infinite on the wire (Float32MultiArray).
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: Most measurements per observable a readout takes (a real device's runs are 1e3-1e5).
+MAX_SHOTS = 1_000_000
+#: Deepest observation history (``queue_depth``): DDS keeps that many samples per reader.
+MAX_QUEUE_DEPTH = 10_000
+#: Largest seed of the sampler (numpy takes any; a 32-bit one is what users pass).
+MAX_SEED = 2**32 - 1
 
 
 def _noise_model(text: str):
@@ -92,9 +100,24 @@ def _noise_model(text: str):
     return parse_noise(text) if text else None
 
 
-def _warn_period_changed(node: PolicyNode, period: float) -> None:
-    if node.mapping is not None:
-        node.inputs.warn_period = period
+def noise_refusal(policy: GreedyPolicy | None, noise) -> str | None:
+    """Why ``noise`` cannot be simulated on ``policy`` (a model with a network that is not a
+    quantum circuit: an MLP, a single qubit), or None if it can (or there is no noise or model).
+    """
+    if policy is None or noise is None or noise.is_ideal:
+        return None
+    kinds = sorted({getattr(q, "kind", "?") for q in policy.members} - {"quantum"})
+    if not kinds:
+        return None
+    return (f"the model served is a {', '.join(kinds)} model; noise is simulated for quantum circuits only "
+            "(set noise:='' to serve it)")
+
+
+def _check_noise(node: PolicyNode, noise) -> None:
+    """Refuse (``ValueError``) a noise model that the served model cannot run under."""
+    reason = noise_refusal(node.policy, noise)
+    if reason is not None:
+        raise ValueError(reason)
 
 
 def _load_mapping(name: str):
@@ -106,13 +129,19 @@ def _load_mapping(name: str):
     return RobotMapping.from_yaml(mapping_path(name))
 
 
-def _check_mapping(node: PolicyNode, mapping) -> None:
-    """Refuse (``ValueError``) a new mapping that switches the interface or does not fit the served model."""
-    if (mapping is None) != (node.mapping is None):
-        now, asked = ("a robot mapping", "the observation/action interface") if mapping is None else (
+def _check_interface(node: PolicyNode, name: str) -> None:
+    """Refuse (``ValueError``) a ``mapping_file`` that switches the interface, before any file is read."""
+    if (not name) != (node.mapping is None):
+        now, asked = ("a robot mapping", "the observation/action interface") if not name else (
             "the observation/action interface", "a robot mapping")
         raise ValueError(f"the node serves {now}; switching the interface to {asked} at run time is refused "
                          "(restart the node with the mapping_file wanted)")
+
+
+def _check_mapping(node: PolicyNode, mapping) -> None:
+    """Refuse (``ValueError``) a new mapping that does not fit the served model (the interface is
+    checked before the file is read: ``_check_interface``).
+    """
     if mapping is None:
         return
     policy = node.policy
@@ -136,25 +165,25 @@ class PolicyNode(Node):
     PARAMETERS = (
         Param("checkpoint", "", "checkpoint JSON to load at start ('' = none)", attribute="checkpoint_path"),
         Param("subscribe_model", True, "take new models from cq2l/policy_model", attribute="subscribe_model"),
-        Param("shots", 0, "measurements per observable for the readout (0 = exact)", minimum=0, live=True,
-              attribute="shots"),
+        Param("shots", 0, "measurements per observable for the readout (0 = exact)", minimum=0, maximum=MAX_SHOTS,
+              live=True, attribute="shots"),
         Param("noise", "", "noise model of the circuits, as `cq2l evaluate --noise` (e.g. depol1=0.001,"
-              "depol2=0.01,damping=0.001,readout=0.02, or a JSON/YAML file; '' = none)", live=True,
-              attribute="noise", convert=_noise_model),
+              "depol2=0.01,damping=0.001,readout=0.02, or a JSON/YAML file; '' = none); quantum models only: "
+              "refused while a classical model is served, and a classical model is refused while it is set",
+              live=True, attribute="noise", convert=_noise_model, validate=_check_noise),
         Param("publish_q_values", True, "also publish q_values for each answer", live=True,
               attribute="publish_q_values"),
-        Param("seed", 0, "seed of the finite-shot sampler"),
-        Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05),
-        Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
-              attribute="warn_period", on_change=_warn_period_changed),
+        Param("seed", 0, "seed of the finite-shot sampler", minimum=0, maximum=MAX_SEED),
+        Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05, maximum=3600.0),
+        WARN_THROTTLE,
         Param("queue_depth", 0, "observation history: 0 keeps all (every observation answered, in order), "
-              "N > 0 keeps the newest N", minimum=0),
+              "N > 0 keeps the newest N", minimum=0, maximum=MAX_QUEUE_DEPTH),
         Param("mapping_file", "", "robot mapping YAML (a bare name is also looked up in the package's config "
               "folder): typed observation topics in, the action's command out, safe command ('' = observation / "
               "action). Live: a new file's action table, safe command and topics take over from the next "
               "observation; a file that does not load or does not fit the model is refused, and so is a switch "
               "between '' and a file (restart for that)", live=True, convert=_load_mapping, on_change=_mapping_changed,
-              validate=_check_mapping),
+              validate=_check_mapping, admit=_check_interface),
         Param("disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
               "the greedy action differ by more than this (inf = never)", minimum=0.0, maximum=math.inf, live=True,
               attribute="disagreement_threshold"),
@@ -162,6 +191,10 @@ class PolicyNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("policy_node", **kwargs)
+        #: Every repeated warning goes through here (``warn_throttle`` per kind of warning).
+        self.log = ThrottledLog(self.get_logger(), lambda: self.warn_period)
+        self.parameters_refused = 0
+        self.last_refusal = ""  # why the last parameter set or model was refused
         values = declare_parameters(self, self.PARAMETERS)
         seed, period, depth = values["seed"], values["diagnostics_period"], values["queue_depth"]
         io_qos = OBSERVATION_QOS if depth == 0 else QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
@@ -195,8 +228,7 @@ class PolicyNode(Node):
                                      raw=True)
         else:
             self.command = MappedCommand(self, mapping)
-            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation,
-                                       warn_period=self.warn_period, guard=self._guarded)
+            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation, log=self.log, guard=self._guarded)
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self._guarded(self.on_model), MODEL_QOS)
         if self.checkpoint_path:
@@ -229,8 +261,7 @@ class PolicyNode(Node):
         else:
             previous = self.inputs
             previous.destroy()
-            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation, warn_period=self.warn_period,
-                                       guard=self._guarded)
+            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation, log=self.log, guard=self._guarded)
             self.inputs.skipped, self.inputs.received = previous.skipped, previous.received
         self.get_logger().info(f"mapping {mapping.path}: {mapping.obs_dim} inputs from "
                                f"{', '.join(x.topic for x in mapping.inputs)}, {mapping.n_actions} commands on "
@@ -246,8 +277,8 @@ class PolicyNode(Node):
                 callback(*args)
             except Exception as err:  # noqa: BLE001 - no message or model may end the node
                 self.callback_errors += 1
-                self.get_logger().error(f"{callback.__name__} failed ({type(err).__name__}): {err}",
-                                        throttle_duration_sec=self.warn_period)
+                self.log.error(f"callback {callback.__name__}", f"{callback.__name__} failed ({type(err).__name__}): "
+                               f"{err}")
 
         return guarded
 
@@ -255,6 +286,9 @@ class PolicyNode(Node):
 
     def _install(self, checkpoint: Checkpoint, source: str) -> None:
         policy = GreedyPolicy(checkpoint)
+        refusal = noise_refusal(policy, self.noise)
+        if refusal is not None:
+            raise CheckpointError(f"{source}: {refusal.replace('the model served is', 'the model is')}")
         mapping = self.mapping
         if mapping is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
             raise CheckpointError(f"{source}: the model takes {policy.obs_dim} inputs and {policy.n_actions} actions, "
@@ -278,20 +312,20 @@ class PolicyNode(Node):
             checkpoint = Checkpoint.from_json(msg.data, MODEL_TOPIC)
             self._install(checkpoint, MODEL_TOPIC)
         except (CheckpointError, ValueError) as err:
-            self.models_rejected += 1
-            self.get_logger().error(f"rejected model: {err}", throttle_duration_sec=self.warn_period)
+            self._reject_model(str(err))
         except Exception as err:  # noqa: BLE001 - whatever a message does, the node must not die
-            self.models_rejected += 1
-            self.get_logger().error(f"rejected model ({type(err).__name__}): {err}",
-                                    throttle_duration_sec=self.warn_period)
+            self._reject_model(f"{type(err).__name__}: {err}")
+
+    def _reject_model(self, reason: str) -> None:
+        self.models_rejected += 1
+        self.last_refusal = f"model: {reason}"
+        self.log.error("model", f"rejected model: {reason}")
 
     # ---- observations ------------------------------------------------------------------
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
-        self.get_logger().warning(
-            f"observation ignored ({reason}): {detail}", throttle_duration_sec=self.warn_period
-        )
+        self.log.warning(f"rejected {reason}", f"observation ignored ({reason}): {detail}")
 
     def parse_observation(self, raw: bytes) -> np.ndarray | None:
         """The observation vector, or None after counting why it cannot be used."""
@@ -329,9 +363,8 @@ class PolicyNode(Node):
         q = policy.q_values(obs, self.shots, self.rng, self.noise)
         if not all(-FLOAT32_MAX <= v <= FLOAT32_MAX for v in q.tolist()):  # NaN fails both
             self.nonfinite_q += 1
-            self.get_logger().warning(f"observation not answered: Q-values {q.tolist()} are not finite in float32 "
-                                      "(the model overflows, e.g. a huge lambda or nu)",
-                                      throttle_duration_sec=self.warn_period)
+            self.log.warning("nonfinite_q", f"observation not answered: Q-values {q.tolist()} are not finite in "
+                             "float32 (the model overflows, e.g. a huge lambda or nu)")
             return
         # Pre-serialised answers: the same CDR bytes as Int32 / Float32MultiArray messages,
         # without building Python message objects on the hot path.
@@ -341,7 +374,7 @@ class PolicyNode(Node):
                 self.q_pub.publish(serialize_vector_cdr(q, "action"))
         except RCLError as err:  # keep-all history full: a matched reader stopped acknowledging
             self.publish_failures += 1
-            self.get_logger().warning(f"answer not published: {err}", throttle_duration_sec=self.warn_period)
+            self.log.warning("publish", f"answer not published: {err}")
             return
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
@@ -380,19 +413,20 @@ class PolicyNode(Node):
                 self.q_pub.publish(serialize_vector_cdr(q, "action"))
         except RCLError as err:
             self.publish_failures += 1
-            self.get_logger().warning(f"answer not published: {err}", throttle_duration_sec=self.warn_period)
+            self.log.warning("publish", f"answer not published: {err}")
             return
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
 
     def _answer_safe(self, command: MappedCommand, reason: str, stamp_ns: int, detail: str) -> None:
-        self.safe[reason] += 1
-        self.get_logger().warning(f"safe command ({reason}): {detail}", throttle_duration_sec=self.warn_period)
+        # The command first: nothing that counts or logs may come between a robot and its safe command.
         try:
             command.publish(None, stamp_ns)
         except RCLError as err:
             self.publish_failures += 1
-            self.get_logger().warning(f"safe command not published: {err}", throttle_duration_sec=self.warn_period)
+            self.log.warning("publish safe", f"safe command not published: {err}")
+        self.safe[reason] += 1
+        self.log.warning(f"safe {reason}", f"safe command ({reason}): {detail}")
 
     def publish_diagnostics(self) -> None:
         """Counters and the model in use."""
@@ -400,6 +434,7 @@ class PolicyNode(Node):
                   "models_loaded": self.models_loaded,
                   "models_rejected": self.models_rejected, "shots": self.shots,
                   "nonfinite_q": self.nonfinite_q, "callback_errors": self.callback_errors,
+                  "parameters_refused": self.parameters_refused, "last_refusal": self.last_refusal or "none",
                   "mean_answer_us": 1e6 * self.busy_seconds / max(1, self.answered)}
         values.update({f"rejected_{k}": v for k, v in self.rejected.items()})
         values.update({f"model_{k}": v for k, v in self.model_info.items()})

@@ -30,6 +30,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from cq2l_ros.checkpoint import GreedyPolicy
+from cq2l_ros.nodes.common import ThrottledLog
 from cq2l_ros.qfunctions import QuantumEnsemble, QuantumQ
 from cq2l_ros.quantum.density import NoiseModel, noisy_q_values
 from cq2l_ros.resources import config_dir
@@ -112,9 +113,9 @@ class MappedInputs:
     """
 
     def __init__(self, node: Node, mapping: RobotMapping, on_observation: Callable[[np.ndarray, int], None],
-                 warn_period: float = 5.0, guard: Callable[[Callable], Callable] | None = None) -> None:
+                 log: ThrottledLog | None = None, guard: Callable[[Callable], Callable] | None = None) -> None:
         self.node, self.mapping, self.on_observation = node, mapping, on_observation
-        self.warn_period = warn_period
+        self.log = log if log is not None else ThrottledLog(node.get_logger())  # the node's, with its warn_throttle
         self.skipped: dict[str, int] = {}
         self.received = 0
         topics = [spec.topic for spec in mapping.inputs]
@@ -156,7 +157,7 @@ class MappedInputs:
         except SkipMessage as err:
             key = " ".join(err.key) if err.key else err.reason
             self.skipped[key] = self.skipped.get(key, 0) + 1
-            self.node.get_logger().warning(f"message skipped: {err.reason}", throttle_duration_sec=self.warn_period)
+            self.log.warning(f"skipped {key}", f"message skipped: {err.reason}")
             return
         stamps = [s for s in map(stamp_of, messages.values()) if s is not None]
         self.on_observation(obs, min(stamps) if stamps else now_ns(self.node))

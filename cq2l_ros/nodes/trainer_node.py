@@ -45,19 +45,28 @@ from cq2l_ros.nodes.common import (
     MODEL_TOPIC,
     TRANSITIONS_QOS,
     TRANSITIONS_TOPIC,
+    WARN_THROTTLE,
     Param,
+    ThrottledLog,
     declare_parameters,
     diagnostic_array,
     run,
 )
 from cq2l_ros.selection import CRITERIA, DeploymentGate
-from cq2l_ros.task import TaskError, TaskSpec, resolve_task
+from cq2l_ros.task import MAX_ACTIONS, MAX_OBS_DIM, TaskError, TaskSpec, resolve_task
 
 CHECKPOINT_NAME = "checkpoint.json"
 #: Held-out transitions kept for the deployment gate (the newest; bounds the cost of a score).
 HELD_OUT_CAPACITY = 5000
 #: ROS parameters cannot be null: this value of an integer setting means ``None`` (n_layers: the environment's).
 UNSET_INT = 0
+#: Largest dataset: the ring grows as data comes (about 1 GB of CartPole rows at this size).
+MAX_CAPACITY = 10_000_000
+#: Largest count of updates (a run's length, or the period of publishing and checkpointing).
+MAX_UPDATES = 10**9
+#: Longest slice of updates: the executor serves nothing else meanwhile (parameter calls,
+#: transitions, diagnostics), so a slice must end well within a service call's timeout.
+MAX_UPDATE_SLICE = 1.0
 
 
 def learner_setting_params(base: LearnerConfig) -> tuple[Param, ...]:
@@ -95,29 +104,29 @@ TRAINER_PARAMETERS = (
           "obs_dim/n_actions and the bags' metadata name no task"),
     Param("task_file", "", "task file (YAML, see cq2l_ros/task.py) of a task of your own ('' = none)"),
     Param("obs_dim", UNSET_INT, f"observation length of a task without a task file, with n_actions ({UNSET_INT}: unset)",
-          minimum=0),
+          minimum=0, maximum=MAX_OBS_DIM),
     Param("n_actions", UNSET_INT, f"number of actions of a task without a task file, with obs_dim ({UNSET_INT}: unset)",
-          minimum=0),
+          minimum=0, maximum=MAX_ACTIONS),
     Param("bags", [], "rosbag2 bags (folders or .mcap/.db3 files) loaded at start"),
     Param("subscribe", True, "also take transitions from cq2l/transitions", attribute="subscribe"),
-    Param("capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1),
-    Param("min_transitions", 1000, "transitions needed before training", minimum=1, live=True,
+    Param("capacity", 1_000_000, "dataset capacity (oldest dropped beyond)", minimum=1, maximum=MAX_CAPACITY),
+    Param("min_transitions", 1000, "transitions needed before training", minimum=1, maximum=MAX_CAPACITY, live=True,
           attribute="min_transitions"),
     Param("max_updates", 0, "stop training after this many updates (0: never); a linear lr_schedule ends here",
-          minimum=0, attribute="max_updates"),
-    Param("publish_every", 1000, "updates between model messages", minimum=1, live=True, attribute="publish_every"),
+          minimum=0, maximum=MAX_UPDATES, attribute="max_updates"),
+    Param("publish_every", 1000, "updates between model messages", minimum=1, maximum=MAX_UPDATES, live=True,
+          attribute="publish_every"),
     Param("checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)"),
-    Param("checkpoint_every", 1000, "updates between checkpoints", minimum=1, live=True,
+    Param("checkpoint_every", 1000, "updates between checkpoints", minimum=1, maximum=MAX_UPDATES, live=True,
           attribute="checkpoint_every"),
     Param("resume", False, "continue from checkpoint_dir/checkpoint.json if present; "
           "learner parameters set now are applied and logged"),
     Param("update_slice", 0.002, "seconds of updates per timer tick (one message is taken between ticks)",
-          minimum=0.0005, live=True, attribute="slice_s"),
+          minimum=0.0005, maximum=MAX_UPDATE_SLICE, live=True, attribute="slice_s"),
     Param("idle_update_slice", 0.02, "seconds of updates per tick while no transitions arrive", minimum=0.0005,
-          live=True, attribute="idle_slice_s"),
-    Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05),
-    Param("warn_throttle", 5.0, "seconds between repeated warnings about rejected messages", minimum=0.0,
-          live=True, attribute="warn_period"),
+          maximum=MAX_UPDATE_SLICE, live=True, attribute="idle_slice_s"),
+    Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05, maximum=3600.0),
+    WARN_THROTTLE,
     # Off by default: the cheap TD criterion ranked a run's checkpoints in reverse order of their
     # returns, and gated on it the demo kept serving its 1,000-update model (README, deployment gate).
     Param("deploy_gate", False, "publish a model only if its offline score on held-out transitions is not worse "
@@ -127,7 +136,7 @@ TRAINER_PARAMETERS = (
           "per model) or td (held-out TD error, cheap, poorly correlated with return); a change rescores the "
           "served model", choices=tuple(CRITERIA), live=True, attribute="gate_criterion", on_change=_gate_changed),
     Param("gate_tolerance", 0.0, "how much worse than the served model's a score may be and still pass the gate",
-          minimum=0.0, live=True, attribute="gate_tolerance", on_change=_gate_changed),
+          minimum=0.0, maximum=1e9, live=True, attribute="gate_tolerance", on_change=_gate_changed),
     Param("holdout_fraction", protocol.HOLDOUT_FRACTION, "share of the data held out of training for the gate "
           "(bag episodes; every n-th live message)", minimum=0.01, maximum=0.5),
 )
@@ -143,6 +152,8 @@ class TrainerNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("trainer_node", **kwargs)
+        #: Repeated warnings and errors, at most one per kind per ``warn_throttle``.
+        self.log = ThrottledLog(self.get_logger(), lambda: self.warn_period)
         values = declare_parameters(self, TRAINER_PARAMETERS)
         env_id, bags, capacity, ckpt_dir = values["env_id"], values["bags"], values["capacity"], values["checkpoint_dir"]
         resume, period, holdout_fraction = values["resume"], values["diagnostics_period"], values["holdout_fraction"]
@@ -309,8 +320,7 @@ class TrainerNode(Node):
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected += 1
         self.reject_reasons[reason] = self.reject_reasons.get(reason, 0) + 1
-        self.get_logger().warning(f"transitions message rejected ({reason}): {detail}",
-                                  throttle_duration_sec=self.warn_period)
+        self.log.warning(f"rejected {reason}", f"transitions message rejected ({reason}): {detail}")
 
     def on_transitions(self, raw: bytes) -> None:
         """Validate one message (N >= 1 rows) and add it to the dataset."""
@@ -370,10 +380,9 @@ class TrainerNode(Node):
         checkpoint = self.learner.checkpoint(self._metadata(), include_training_state=False)
         gate = self.gate
         if gate is not None and not gate.consider(checkpoint, self.held_out.transitions(), self.held_out.total_added):
-            self.get_logger().info(
-                f"deployment gate: the model at {self.learner.updates} updates scores worse on held-out data "
-                f"({gate.criterion}) than the one served (at {gate.served.metadata.get('updates')} updates); "
-                f"not published", throttle_duration_sec=10.0)
+            self.log.info("gate", f"deployment gate: the model at {self.learner.updates} updates scores worse on "
+                          f"held-out data ({gate.criterion}) than the one served (at "
+                          f"{gate.served.metadata.get('updates')} updates); not published")
             return False
         self.model_pub.publish(String(data=checkpoint.to_json(include_training_state=False)))
         return True
@@ -392,10 +401,10 @@ class TrainerNode(Node):
         except OSError as err:
             self.checkpoint_write_failures += 1
             self.checkpoint_error = err.strerror or str(err)
-            self.get_logger().error(
-                f"cannot write {self.checkpoint_path} at {self.learner.updates} updates ({self.checkpoint_error}); "
-                f"training goes on, the previous checkpoint file is kept "
-                f"({self.checkpoint_write_failures} failed write(s) so far)", throttle_duration_sec=10.0)
+            self.log.error("checkpoint write",
+                           f"cannot write {self.checkpoint_path} at {self.learner.updates} updates "
+                           f"({self.checkpoint_error}); training goes on, the previous checkpoint file is kept "
+                           f"({self.checkpoint_write_failures} failed write(s) so far)")
             return False
         self.checkpoint_error = ""
         self.last_saved = self.learner.updates
