@@ -346,7 +346,9 @@ def _on_set_parameters(node: Node, table: dict[str, Param], params: list[Paramet
             if spec.attribute is not None:
                 setattr(node, spec.attribute, previous)
             return _refuse(node, f"parameter {spec.name}: not applied ({one_line(err)})")
-        log_line(node.get_logger(), "info", f"parameter {spec.name} set to {given!r}")  # as given, not as converted
+        shown = repr(given)  # as given, not as converted
+        shown = shown if len(shown) <= MAX_REASON_CHARS else shown[: MAX_REASON_CHARS - 3] + "..."
+        log_line(node.get_logger(), "info", f"parameter {spec.name} set to {shown}")
     return SetParametersResult(successful=True)
 
 
