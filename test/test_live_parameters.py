@@ -409,3 +409,71 @@ def test_a_classical_model_is_refused_while_noise_is_set(graph, tmp_path):
     with pytest.raises(ValueError, match="parameter checkpoint: .*quantum circuits only"):
         PolicyNode(context=graph.context, parameter_overrides=params(
             checkpoint=classical_checkpoint(tmp_path), noise="depol1=0.01"))
+
+
+# ---- the throttled log itself --------------------------------------------------------------------
+
+
+def test_throttled_log_holds_back_per_kind_reads_the_period_live_and_never_raises(monkeypatch):
+    import rclpy.logging
+
+    from cq2l_ros.nodes import common
+
+    clock = [100.0]
+    monkeypatch.setattr(common.time, "monotonic", lambda: clock[0])
+    lines = []
+
+    class Recorder:
+        def warning(self, text):
+            lines.append(("warning", text))
+
+        def error(self, text):
+            lines.append(("error", text))
+
+        def info(self, text):
+            lines.append(("info", text))
+
+    period = [5.0]
+    log = common.ThrottledLog(Recorder(), lambda: period[0])
+    assert log.warning("a", "first") and not log.warning("a", "again") and log.warning("b", "other kind")
+    clock[0] += 1.0
+    assert not log.warning("a", "held")
+    period[0] = 0.5  # a live warn_throttle: the next line of "a" is due at once
+    assert log.warning("a", "after the change")
+    assert lines[-1] == ("warning", "after the change (2 more held back)")
+    period[0] = 0.0
+    assert all(log.error("c", "each one") for _ in range(3))
+
+    # rclpy's own logger, every severity through one helper, the period changed between calls.
+    real = common.ThrottledLog(rclpy.logging.get_logger("throttle_test"), lambda: period[0])
+    for period[0] in (5.0, 1.0, 0.0, 2.0):
+        clock[0] += 10.0
+        real.warning("w", "w")
+        real.error("e", "e")
+        real.info("i", "i")
+
+    class Broken:
+        def warning(self, text):
+            raise ValueError("Logging filter parameters cannot be changed between calls.")
+
+        error = info = warning
+
+    assert common.ThrottledLog(Broken(), 0.0).warning("x", "to stderr instead")  # no exception
+
+
+def test_a_failing_logger_never_costs_the_robot_its_safe_command(graph):
+    node = policy_node(graph)  # no model: the safe command
+    robot = Robot(graph)
+    assert graph.spin_until(lambda: robot.pub.get_subscription_count() > 0 and node.count_subscribers("cmd") > 0)
+
+    class Broken:
+        def warning(self, text):
+            raise RuntimeError("the logger is gone")
+
+        error = info = warning
+
+    node.log.logger = Broken()
+    for _ in range(3):
+        robot.send(graph)
+        assert robot.commands[-1].data == 0.0
+    assert node.safe["no_model"] == 3 and node.callback_errors == 0
