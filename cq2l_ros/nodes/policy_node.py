@@ -6,7 +6,10 @@ checkpoint JSON, transient_local); publishes ``action`` (Int32) and ``q_values``
 ``/diagnostics``; a model that does not validate is rejected and the old one kept. An
 observation whose Q-values are not finite (a model that overflows) gets no answer either,
 counted as ``nonfinite_q``; an unexpected exception in a callback is counted and logged,
-never the end of the node.
+never the end of the node. ``noise`` is simulated for quantum circuits only: a set while a
+classical model (an MLP, a single qubit) is served is refused with the reason, and so is such
+a model while noise is set (counted in ``models_rejected``); the last refusal's reason is
+``last_refusal`` in ``/diagnostics``.
 
 With a robot mapping (``mapping_file``, see ``cq2l_ros.robot.mapping``) the node talks the
 robot's own messages instead: it subscribes the mapping's observation topics (typed, best
