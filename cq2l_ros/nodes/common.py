@@ -243,6 +243,9 @@ class ThrottledLog:
     logger with no filter arguments (``log_line``), so it never raises.
     """
 
+    #: Kinds remembered at most (then forgotten at once, so a line of each may go out again).
+    MAX_KINDS = 1024
+
     def __init__(self, logger: Any, period: Callable[[], float] | float = DEFAULT_WARN_PERIOD) -> None:
         self.logger = logger
         self._period = period if callable(period) else (lambda: period)
@@ -272,6 +275,9 @@ class ThrottledLog:
             self._held[key] = self._held.get(key, 0) + 1
             return False
         held = self._held.pop(key, 0)
+        if len(self._last) >= self.MAX_KINDS and key not in self._last:  # keys built from input: stay bounded
+            self._last.clear()
+            self._held.clear()
         self._last[key] = now
         log_line(self.logger, severity, f"{text} ({held} more held back)" if held else text)
         return True
