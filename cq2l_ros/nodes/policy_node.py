@@ -112,8 +112,7 @@ def noise_refusal(policy: GreedyPolicy | None, noise) -> str | None:
     kinds = sorted({getattr(q, "kind", "?") for q in policy.members} - {"quantum"})
     if not kinds:
         return None
-    return (f"the model served is a {', '.join(kinds)} model; noise is simulated for quantum circuits only "
-            "(set noise:='' to serve it)")
+    return f"noise is simulated for quantum circuits only, not a {', '.join(kinds)} model (noise:='' serves one)"
 
 
 def _check_noise(node: PolicyNode, noise) -> None:
@@ -291,7 +290,7 @@ class PolicyNode(Node):
         policy = GreedyPolicy(checkpoint)
         refusal = noise_refusal(policy, self.noise)
         if refusal is not None:
-            raise CheckpointError(f"{source}: {refusal.replace('the model served is', 'the model is')}")
+            raise CheckpointError(f"{source}: {refusal}")
         mapping = self.mapping
         if mapping is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
             raise CheckpointError(f"{source}: the model takes {policy.obs_dim} inputs and {policy.n_actions} actions, "
