@@ -10,7 +10,9 @@ Two interfaces (parameter ``interface``):
   ``linear.x`` by ``command_type``), steps the task and publishes the state as
   ``sensor_msgs/msg/JointState`` on ``joint_states``, stamped by the node clock. The robot does
   not wait for anyone: a tick with no command newer than the last tick holds the last one and
-  counts as a stale-command tick. The state that ends an episode is published (as a robot's
+  counts as a stale-command tick; after ``command_timeout`` seconds with no command at all it
+  applies the safe command (no push, 0) instead, as ``ros2_control``-style drivers do, each such
+  tick counted (``command_timeout_ticks``). The state that ends an episode is published (as a robot's
   log would show it); the next tick resets the task and publishes the episode number
   (``std_msgs/msg/UInt32``, latched) on ``episode``, and the one after publishes the new start
   state; neither applies a command. Before the first command the robot publishes its start
@@ -33,7 +35,7 @@ Two interfaces (parameter ``interface``):
 
 Both publish each episode's return on ``episode_return``. At the end: a summary (mean/std
 return, latency percentiles, missing, late and discarded answers in lockstep; stale-command
-ticks in robot mode) in the log, ``/diagnostics`` and optionally a JSON file; then the node
+and command-timeout ticks in robot mode) in the log, ``/diagnostics`` and optionally a JSON file; then the node
 exits. Reset seeds are the protocol's ``split`` episodes (validation by default) of ``seed``.
 
 The rest of this docstring is about the lockstep interface.
@@ -105,6 +107,8 @@ COMMAND_TYPES = ("std_msgs/msg/Float64", "geometry_msgs/msg/Twist", "geometry_ms
 JOINT_STATES_TOPIC = "joint_states"
 COMMAND_TOPIC = "cmd"
 EPISODE_TOPIC = "episode"
+#: What the robot applies when its commands stop (command_timeout): no push, no torque.
+SAFE_COMMAND = 0.0
 #: The episode number: latched, so a recorder or policy that starts later knows the episode.
 EPISODE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -171,6 +175,9 @@ class GymBridgeNode(Node):
               minimum=0.0, maximum=100_000.0, attribute="rate_hz"),
         Param("command_type", COMMAND_TYPES[0], f"robot interface: type of the cmd topic, one of "
               f"{', '.join(COMMAND_TYPES)}", choices=COMMAND_TYPES, attribute="command_type"),
+        Param("command_timeout", 0.5, "robot interface: seconds without a command after which the robot applies "
+              "the safe command (0, no push) until the next one comes (0 = hold the last command forever)",
+              minimum=0.0, attribute="command_timeout"),
         Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
               attribute="warn_period"),
     )
@@ -364,6 +371,8 @@ class GymBridgeNode(Node):
         self.episode_stale = 0
         self.commands = self.rejected_commands = 0
         self.command: float | None = None  # the newest command; None until one comes
+        self.command_at = 0.0  # monotonic time the newest command came
+        self.timeout_ticks = 0  # ticks that applied the safe command: no command for command_timeout
         self.command_seq = self.applied_seq = 0  # commands received / the one the last tick applied
         self.state_stamp_ns: int | None = None  # stamp of the newest state published
         self.resetting: str | None = None  # after a terminal state: "reset", then "start"
@@ -397,6 +406,7 @@ class GymBridgeNode(Node):
         if answered is not None:
             self.latencies.append((now_ns(self) - answered) * 1e-9)
         self.command, self.command_seq = value, self.command_seq + 1
+        self.command_at = time.monotonic()
         self.commands += 1
 
     def on_tick(self) -> None:
@@ -429,7 +439,14 @@ class GymBridgeNode(Node):
             self.stale += 1
             self.episode_stale += 1
         self.applied_seq = self.command_seq
-        _, reward, terminated, truncated, _ = self.env.step(self.robot.action(self.command))
+        command = self.command
+        silent = time.monotonic() - self.command_at
+        if self.command_timeout and silent > self.command_timeout:  # the driver's own watchdog
+            command = SAFE_COMMAND
+            self.timeout_ticks += 1
+            self.get_logger().warning(f"no command for {silent:.3f}s (command_timeout {self.command_timeout:g}s): "
+                                      "applying the safe command", throttle_duration_sec=self.warn_period)
+        _, reward, terminated, truncated, _ = self.env.step(self.robot.action(command))
         self.steps += 1
         self.episode_return += float(reward)
         self._publish_joints()
@@ -468,7 +485,7 @@ class GymBridgeNode(Node):
                 "std_return": float(np.std(self.returns)) if self.returns else float("nan"),
                 "returns": self.returns, "stale_command_ticks": self.stale, "waiting_states": self.waiting_states,
                 "stale_ticks_per_episode": self.stale_per_episode, "commands": self.commands,
-                "rejected_commands": self.rejected_commands, **pct,
+                "rejected_commands": self.rejected_commands, "command_timeout_ticks": self.timeout_ticks, **pct,
                 "latency_max_ms": float(lat.max()) if lat.size else float("nan"),
             }
         return {
