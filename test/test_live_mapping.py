@@ -53,8 +53,9 @@ def test_a_new_action_table_takes_effect_on_the_next_answer(graph, tmp_path, che
     publisher = node.command.publisher
     result = client.set(mapping_file=doubled)
     assert result.successful, result.reason
-    assert client.get("mapping_file") == doubled and node.mapping.path == doubled
-    robot.send(graph)
+    assert client.get("mapping_file") == doubled
+    robot.send(graph)  # built by the new mapping: it fits the robot's messages, so it serves
+    assert node.mapping.path == doubled
     assert robot.commands[-1].data == 2 * first  # the same action, the new table's command
     assert node.command.publisher is publisher  # same topic and type: the same publisher
     robot.send(graph, age=1.0)
@@ -122,19 +123,25 @@ def test_a_new_command_topic_and_new_inputs_replace_the_publisher_and_the_subscr
     commands = []
     arm.create_subscription(TwistStamped, "cmd_vel", commands.append, COMMAND_QOS)
     node.inputs.skipped["joint_states position.pole"] = 2  # counters survive the rebuild
+    robot.send(graph)  # serving
     result = client.set(mapping_file=moved)
     assert result.successful, result.reason
-    # The old subscription and publisher are gone, the new ones are there.
-    assert graph.spin_until(lambda: robot.pub.get_subscription_count() == 0 and node.count_publishers("cmd") == 0)
+    # The new subscription and publisher are there beside the old ones until a first message fits.
     assert graph.spin_until(lambda: states.get_subscription_count() > 0 and node.count_subscribers("cmd_vel") > 0)
+    assert robot.pub.get_subscription_count() == 1 and node.mapping.path == MAPPING
+    robot.send(graph)
+    assert robot.commands[-1].data in (-1.0, 1.0)  # the old mapping still serves
+    count = len(robot.commands)
     sent = joint_state(arm, STATE)
     states.publish(sent)
     assert graph.spin_until(lambda: len(commands) == 1, 5)
+    # Then the old subscription and publisher are gone.
+    assert graph.spin_until(lambda: robot.pub.get_subscription_count() == 0 and node.count_publishers("cmd") == 0)
     action = GreedyPolicy(Checkpoint.load(checkpoint)).act(np.array(STATE))
     assert commands[0].twist.linear.x == (3.0 if action == 1 else -3.0)
     assert commands[0].header.stamp == sent.header.stamp
     assert node.inputs.skipped == {"joint_states position.pole": 2}
-    assert robot.commands == []  # nothing on the old topic
+    assert len(robot.commands) == count  # nothing more on the old topic
 
 
 def test_an_unmapped_policy_refuses_a_mapping_at_run_time(graph, tmp_path, checkpoint):

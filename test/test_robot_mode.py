@@ -5,6 +5,7 @@ through a robot mapping, and the safety rules (stale observation, no model, disa
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -110,7 +111,7 @@ def test_robot_bridge_holds_the_last_command_and_counts_stale_ticks(graph):
 
     driver = Driver(graph, lambda state: 1.0, msg_type=Twist, limit=1)  # one command, then silence
     bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
-        interface="robot", episodes=3, rate_hz=500.0, command_type="geometry_msgs/msg/Twist")))
+        interface="robot", episodes=3, rate_hz=500.0, command_type="geometry_msgs/msg/Twist", command_timeout=0.0)))
     assert graph.spin_until(lambda: bridge.done.done(), 30)
     summary = bridge.summary()
     assert driver.sent == 1 and summary["commands"] == 1
@@ -154,6 +155,11 @@ def joint_state(node, state=STATE, age: float = 0.0, names=("cart", "pole")) -> 
     return msg
 
 
+#: Longer than the bundled mapping's max_age and a watchdog period: the safe command the policy
+#: sends once observations stop has come by then.
+SILENCE_SETTLES = 0.25
+
+
 class Robot:
     """Publishes joint states and collects the commands (Float64 or TwistStamped) on cmd."""
 
@@ -162,11 +168,16 @@ class Robot:
         self.pub = self.node.create_publisher(JointState, "joint_states", COMMAND_QOS)
         self.commands = []
         self.node.create_subscription(msg_type, "cmd", self.commands.append, COMMAND_QOS)
+        self.sent_at = -float("inf")
 
     def send(self, graph: Graph, **kwargs) -> None:
-        """Publish a joint state and wait for its command."""
+        """Publish a joint state and wait for its command (after the policy's watchdog has answered
+        the silence since the previous one, so the command that comes is this state's).
+        """
+        graph.spin_for(SILENCE_SETTLES - (time.monotonic() - self.sent_at))
         count = len(self.commands)
         self.pub.publish(joint_state(self.node, **kwargs))
+        self.sent_at = time.monotonic()
         assert graph.spin_until(lambda: len(self.commands) > count, 5)
 
 
@@ -177,7 +188,7 @@ def policy_node(graph: Graph, **overrides):
         **{"mapping_file": MAPPING, "subscribe_model": False, **overrides})))
 
 
-def test_policy_serves_a_mapped_robot_stamps_its_answers_and_skips_what_lacks_a_joint(graph, tmp_path):
+def test_policy_serves_a_mapped_robot_stamps_its_answers_and_answers_a_missing_joint_safely(graph, tmp_path):
     from geometry_msgs.msg import TwistStamped
 
     from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
@@ -193,8 +204,6 @@ def test_policy_serves_a_mapped_robot_stamps_its_answers_and_skips_what_lacks_a_
     assert graph.spin_until(lambda: robot.pub.get_subscription_count() > 0 and node.count_subscribers("cmd") > 0)
     reference = GreedyPolicy(Checkpoint.load(ckpt))
     for state in ([0.01, 0.2, -0.03, 0.1], [0.5, -1.0, 0.1, 0.4], [-0.2, 0.0, 0.05, -0.3]):
-        robot.pub.publish(joint_state(robot.node, state, names=("cart",)))  # no pole: counted, skipped
-        assert graph.spin_until(lambda: node.inputs.skipped_total == len(robot.commands) + 1, 5)
         sent = joint_state(robot.node, state)
         robot.pub.publish(sent)
         count = len(robot.commands)
@@ -202,7 +211,11 @@ def test_policy_serves_a_mapped_robot_stamps_its_answers_and_skips_what_lacks_a_
         answer = robot.commands[-1]
         assert answer.header.stamp == sent.header.stamp  # the stamp of the observation it answers
         assert answer.twist.linear.x == (1.0 if reference.act(np.array(state)) == 1 else -1.0)
-    assert node.commands == 3 and sum(node.safe.values()) == 0
+        # After the start a message without the pole is counted and answered with the safe command.
+        robot.pub.publish(joint_state(robot.node, state, names=("cart",)))
+        assert graph.spin_until(lambda n=count: len(robot.commands) > n + 1, 5)
+        assert robot.commands[-1].twist.linear.x == 0.0 and node.safe["mismatch"] == len(robot.commands) // 2
+    assert node.commands == 3 and sum(node.safe.values()) - node.safe["silent"] == 3
     assert node.inputs.skipped == {"joint_states position.pole": 3}
 
 
@@ -235,7 +248,8 @@ def test_policy_sends_the_safe_command_when_stale_without_a_model_or_out_of_dist
     node.disagreement_threshold = 0.3  # what a live parameter set does
     robot.send(graph)
     assert robot.commands[-1].data in (-1.0, 1.0) and node.commands == 1
-    assert node.safe == {"stale": 1, "no_model": 0, "disagreement": 1, "non_finite": 0}
+    assert {k: v for k, v in node.safe.items() if k != "silent"} == {"stale": 1, "mismatch": 0, "no_model": 0,
+                                                                    "disagreement": 1, "non_finite": 0}
     assert graph.spin_until(lambda: reports and reports[-1].get("safe_disagreement") == "1", 5)
     assert reports[-1]["safe_stale"] == "1" and float(reports[-1]["disagreement_last"]) == pytest.approx(0.2864, abs=1e-3)
 
@@ -294,19 +308,22 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path, 
     graph.add(node)
     graph.add(bridge)
     assert graph.spin_until(lambda: bridge.done.done(), 30)
-    graph.spin_for(0.1)
+    # The robot stopped: the policy's watchdog sends the safe command once, and the log has it too.
+    assert graph.spin_until(lambda: node.safe["silent"] == 1, 5)
     summary = bridge.summary()
     # Played step by step that policy makes 164 and 77 on these episodes (random play: about 22);
     # a stale tick (the last command held once more) changes little.
     assert summary["mean_return"] >= 50, summary["returns"]
     # A state may be dropped on the way (the policy reads the newest only), never answered unsafely.
-    assert node.commands > 0.8 * bridge.steps and sum(node.safe.values()) == 0
-    assert graph.spin_until(lambda: recorder.counts["/cmd"] == node.commands, 5)  # every command recorded
+    # (A machine stalled beyond max_age in the run gets the safe command then too: silent.)
+    safe = sum(node.safe.values())
+    assert node.commands > 0.8 * bridge.steps and safe == node.safe["silent"]
+    assert graph.spin_until(lambda: recorder.counts["/cmd"] == node.commands + safe, 5)  # every command recorded
     recorder.on_shutdown()
 
     # The log through the mapping: one transition per step that had its own command.
     transitions, counts = read_robot_bag(bag, MAPPING)
-    assert counts.skipped_total == 0 and counts.beyond_tolerance == 0 and counts.episodes == 2
+    assert counts.skipped_total == 0 and counts.beyond_tolerance <= safe and counts.episodes == 2  # the safe command
     # Before the first command the start state is published every tick; a command can reach the
     # recorder before one of those repeats and so pair two of them (the robot had not moved yet).
     assert bridge.steps - summary["stale_command_ticks"] - 1 <= len(transitions)

@@ -13,11 +13,27 @@ robot's own messages instead: it subscribes the mapping's observation topics (ty
 effort, synchronised by approximate time when there are several), builds the observation with
 the mapping and publishes the greedy action's command on the mapping's command topic, stamped
 with the observation's stamp when the command type has a header (``q_values`` as before; no
-``observation`` / ``action``). A message lacking a mapped joint or field is counted
-(``skipped``) and gets no answer. Every other observation gets a command: the mapping's safe
-command, counted per reason in ``/diagnostics`` (``safe_<reason>``), when
+``observation`` / ``action``). A message with an unset header stamp (0) is taken as measured
+when it arrived (one warning per topic, counted as ``unstamped``).
+
+The mapping is checked against the live robot: the types of the mapped topics' publishers
+(observations) and subscribers (command) in the ROS graph, and the fields and joints against
+the messages. Until a first observation has been built and the command has a matched subscriber
+(the start), a mismatch is a one-line error and the node exits (code 2). Found later (a publisher
+of another type appears, a message lacks a mapped joint), it is counted (``skipped``), raises
+``/diagnostics`` to ERROR and gets the safe command, until the graph or the messages fit again.
+QoS deadline and liveliness events are not used: a subscription that requests a finite deadline
+or lease does not match a publisher that offers none (the default of every driver).
+
+Every observation gets a command: the mapping's safe command, counted per reason in
+``/diagnostics`` (``safe_<reason>``), when
 
 - ``stale``: it is older than the mapping's ``max_age`` by the node clock;
+- ``silent``: no observation has arrived for ``max_age`` (a watchdog timer checking every
+  ``max_age / 10``, not the next message: the safe command goes out once per silence, for the
+  driver to hold; ``/diagnostics`` WARN, ERROR after ``10 x max_age``). Armed by the first
+  observation;
+- ``mismatch``: the mapping does not fit the live robot (above);
 - ``no_model``: no model has come yet;
 - ``disagreement``: the networks of the model (A and B) disagree on the greedy action's value
   by more than ``disagreement_threshold`` (an out-of-distribution sign; the spread is
@@ -27,10 +43,17 @@ command, counted per reason in ``/diagnostics`` (``safe_<reason>``), when
 ``mapping_file`` is live: a set loads and validates the new mapping (a file that does not
 load is refused with the mapping's one-line reason; the same path again reloads an edited file),
 refuses one whose observation size and action count do not fit the served model (with no model
-yet any is taken, and a model must then fit it), and otherwise swaps the command side (action table,
-safe command, topic and type) between two observations in one reference assignment, with a new
-publisher only if the topic or type changed; new observation topics, types or synchronisation
-rebuild the subscriptions (the old ones are destroyed; the counters carry on). Switching
+yet any is taken, and a model must then fit it). An accepted mapping is then checked against the
+live robot as at start, off the serving path, while the previous one keeps serving: with the same
+inputs, the next message is built by the new mapping; with new topics, types or synchronisation,
+new subscriptions wait for their first message beside the old ones (and a new command topic gets
+its publisher at once, so it is matched by then). When the check passes, the command side (action
+table, safe command, topic and type) and the inputs are swapped in between two observations (the
+old subscriptions and publisher destroyed; the counters carry on); when it fails (a joint the
+messages lack, a publisher of another type), the mapping is refused with a one-line error, named
+in ``/diagnostics`` (``mapping_refused``), and the parameter is set back to the mapping serving.
+Before anything was served, or when it gives a mapped topic another type (one DDS participant
+cannot hold a topic under two types), a new mapping is taken at once. Switching
 between the ``observation`` / ``action`` interface and a mapping ('' to a file or back) is
 refused: it changes what the node subscribes and publishes under its clients, so it takes a
 restart.
@@ -46,7 +69,9 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray, Int32, String
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
@@ -73,6 +98,7 @@ from cq2l_ros.nodes.robot_io import (
     MemberValues,
     command_messages,
     disagreement,
+    graph_mismatches,
     mapping_path,
     message_type,
     now_ns,
@@ -82,7 +108,19 @@ from cq2l_ros.quantum.density import parse_noise
 
 REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
 #: Why a mapped observation got the safe command (see the module docstring).
-SAFE_REASONS = ("stale", "no_model", "disagreement", "non_finite")
+SAFE_REASONS = ("stale", "silent", "mismatch", "no_model", "disagreement", "non_finite")
+#: Seconds between two checks of the ROS graph against the mapping (a local cache query, ~50 us).
+GRAPH_CHECK_PERIOD = 0.1
+#: /diagnostics goes from WARN to ERROR when observations have been silent this many max_age.
+SILENT_ERROR_FACTOR = 10.0
+
+
+def watchdog_period(mapping) -> float:
+    """Seconds between two safety checks: a tenth of ``max_age`` (so the safe command follows a
+    silence within 1.1 x max_age), at most ``GRAPH_CHECK_PERIOD``, at least 1 ms.
+    """
+    max_age = mapping.max_age if mapping is not None else None
+    return GRAPH_CHECK_PERIOD if max_age is None else min(GRAPH_CHECK_PERIOD, max(0.001, max_age / 10))
 #: Q-values beyond this are infinite on the wire (Float32MultiArray).
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
@@ -183,6 +221,20 @@ class PolicyNode(Node):
         self.safe = dict.fromkeys(SAFE_REASONS, 0)
         self.commands = 0  # mapped observations answered with the greedy action's command
         self.disagreement_last = self.disagreement_max = 0.0
+        self.done = Future()  # completed (exit code 2) when the mapping does not fit the robot at start
+        self.exit_code = 0
+        #: A first observation was built and the command publisher is matched: from then on a mismatch
+        #: is a fault (ERROR, safe command), not the end of the node.
+        self.serving = False
+        self.graph_fault: str | None = None  # an endpoint of another type in the graph (re-checked)
+        self.message_fault: str | None = None  # the newest message lacked a mapped value
+        self.silent_safe_ns: int | None = None  # when the watchdog sent the safe command for this silence
+        self.graph_checked = -math.inf
+        self.answered_stamp_ns: int | None = None  # stamp of the newest mapped observation answered
+        self.pending: PendingMapping | None = None  # a live mapping being checked against the robot
+        self.mapping_refused = ""  # the last live mapping refused by that check, and why
+        self._reverting = False
+        self.watchdog = None
 
         self.action_pub = self.create_publisher(Int32, ACTION_TOPIC, ANSWER_QOS)
         self.q_pub = self.create_publisher(Float32MultiArray, Q_VALUES_TOPIC, ANSWER_QOS)
@@ -195,8 +247,8 @@ class PolicyNode(Node):
                                      raw=True)
         else:
             self.command = MappedCommand(self, mapping)
-            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation,
-                                       warn_period=self.warn_period, guard=self._guarded)
+            self.inputs = self._inputs(mapping, self.on_mapped_observation, self._on_skip)
+            self.watchdog = self.create_timer(watchdog_period(mapping), self._guarded(self.check_safety))
         if self.subscribe_model:
             self.create_subscription(String, MODEL_TOPIC, self._guarded(self.on_model), MODEL_QOS)
         if self.checkpoint_path:
@@ -215,9 +267,100 @@ class PolicyNode(Node):
         command = self.command
         return command.mapping if command is not None else None
 
+    def _inputs(self, mapping, on_observation, on_skip) -> MappedInputs:
+        return MappedInputs(self, mapping, on_observation, warn_period=self.warn_period, guard=self._guarded,
+                            on_skip=on_skip)
+
     def use_mapping(self, mapping) -> None:
-        """Serve through ``mapping`` from the next observation on (checked by ``_check_mapping``):
-        the command side in one assignment, the inputs rebuilt only if their topics changed.
+        """Serve through ``mapping`` (checked by ``_check_mapping``) once it is checked against the
+        live robot (see the module docstring); at once if nothing was served yet.
+        """
+        if self._reverting:  # the parameter set back to the mapping that serves
+            return
+        self._drop_pending()
+        if not self.serving or retyped(self.mapping, mapping):
+            self._use_now(mapping)
+            return
+        old = self.command
+        command = MappedCommand(self, mapping, publisher=old.publisher if old.same_topic(mapping) else None)
+        inputs = None
+        if same_inputs(self.inputs.mapping, mapping):
+            self.inputs.candidate, self.inputs.on_candidate = mapping, self._candidate_checked
+        else:
+            inputs = self._inputs(mapping, self._pending_observation, self._pending_skip)
+        self.pending = PendingMapping(mapping, command, inputs)
+        self.get_logger().info(f"mapping {mapping.path}: checking it against the robot's messages; "
+                               f"{self.mapping.path} serves until then")
+
+    def _candidate_checked(self, mapping, error) -> None:
+        if error is None:
+            self._take_pending()
+        else:
+            self._refuse_pending(error.reason)
+
+    def _pending_observation(self, obs: np.ndarray, stamp_ns: int) -> None:
+        self._take_pending()
+        if stamp_ns != self.answered_stamp_ns:  # the old subscriptions took the same message already
+            self.on_mapped_observation(obs, stamp_ns)
+
+    def _pending_skip(self, error) -> None:
+        self._refuse_pending(error.reason)
+
+    def _take_pending(self) -> None:
+        """The checked pending mapping serves: its command side in one assignment, then its inputs."""
+        pending, self.pending = self.pending, None
+        old = self.command
+        self.command = pending.command  # one assignment: the whole table
+        if pending.command.publisher is not old.publisher:
+            self.destroy_publisher(old.publisher)
+        if pending.inputs is not None:
+            previous, new = self.inputs, pending.inputs
+            previous.destroy()
+            for key, count in previous.skipped.items():
+                new.skipped[key] = new.skipped.get(key, 0) + count
+            new.received += previous.received
+            new.unstamped += previous.unstamped
+            new.on_observation, new.on_skip = self.on_mapped_observation, self._on_skip
+            self.inputs = new
+        self._mapping_served()
+
+    def _drop_pending(self) -> PendingMapping | None:
+        pending, self.pending = self.pending, None
+        if pending is not None:
+            if pending.inputs is not None:
+                pending.inputs.destroy()
+            if pending.command.publisher is not self.command.publisher:
+                self.destroy_publisher(pending.command.publisher)
+        self.inputs.candidate = None
+        return pending
+
+    def _refuse_pending(self, reason: str) -> None:
+        """The pending mapping does not fit the robot: dropped, named, and the parameter set back."""
+        pending = self._drop_pending()
+        if pending is None:
+            return
+        self.mapping_refused = f"{pending.mapping.path}: {reason}"
+        self.get_logger().error(f"mapping {pending.mapping.path} refused: {reason}; {self.mapping.path} keeps serving")
+        self._reverting = True
+        try:
+            self.set_parameters([Parameter("mapping_file", value=self.mapping.path)])
+        finally:
+            self._reverting = False
+
+    def _mapping_served(self) -> None:
+        mapping = self.mapping
+        period = watchdog_period(mapping)
+        if abs(self.watchdog.timer_period_ns * 1e-9 - period) > 1e-9:
+            self.destroy_timer(self.watchdog)
+            self.watchdog = self.create_timer(period, self._guarded(self.check_safety))
+        self.graph_fault = self.message_fault = None
+        self.get_logger().info(f"mapping {mapping.path}: {mapping.obs_dim} inputs from "
+                               f"{', '.join(x.topic for x in mapping.inputs)}, {mapping.n_actions} commands on "
+                               f"{mapping.command.topic} ({mapping.command.type_name})")
+
+    def _use_now(self, mapping) -> None:
+        """Serve through ``mapping`` from the next observation on: the command side in one
+        assignment, the inputs rebuilt only if their topics changed.
         """
         old = self.command
         publisher = old.publisher if old.same_topic(mapping) else None
@@ -229,12 +372,61 @@ class PolicyNode(Node):
         else:
             previous = self.inputs
             previous.destroy()
-            self.inputs = MappedInputs(self, mapping, self.on_mapped_observation, warn_period=self.warn_period,
-                                       guard=self._guarded)
+            self.inputs = self._inputs(mapping, self.on_mapped_observation, self._on_skip)
             self.inputs.skipped, self.inputs.received = previous.skipped, previous.received
-        self.get_logger().info(f"mapping {mapping.path}: {mapping.obs_dim} inputs from "
-                               f"{', '.join(x.topic for x in mapping.inputs)}, {mapping.n_actions} commands on "
-                               f"{mapping.command.topic} ({mapping.command.type_name})")
+        self._mapping_served()
+
+    # ---- the mapping against the live robot ------------------------------------------------
+
+    def _fatal(self, reason: str) -> None:
+        """A mapping that does not fit the robot at start: one line, then the node ends (code 2)."""
+        if self.done.done():
+            return
+        self.get_logger().error(f"mapping {self.mapping.path} does not fit the robot: {reason}")
+        self.exit_code = 2
+        self.done.set_result(reason)
+
+    def _on_skip(self, error) -> None:
+        """A message lacking a mapped value: the end at start, later a fault answered safely."""
+        if not self.serving:
+            self._fatal(f"{error.reason} (the first message; check the mapping's fields and joints)")
+            return
+        self.message_fault = error.reason
+        self._answer_safe(self.command, "mismatch", now_ns(self), error.reason)
+
+    def check_safety(self) -> None:
+        """The watchdog (on a timer): the graph against the mapping, and silence beyond ``max_age``."""
+        if self.mapping is None or self.done.done():
+            return
+        command = self.command
+        now = now_ns(self)
+        clock = time.monotonic()
+        if clock - self.graph_checked >= GRAPH_CHECK_PERIOD:
+            self.graph_checked = clock
+            pending = self.pending
+            if pending is not None:
+                problems = graph_mismatches(self, pending.mapping)
+                if problems:
+                    self._refuse_pending(problems[0])
+            problems = graph_mismatches(self, command.mapping)
+            if problems and not self.serving:
+                self._fatal(problems[0])
+                return
+            fault = "; ".join(problems) or None
+            if fault is not None and fault != self.graph_fault:
+                self.get_logger().error(f"mapping {command.mapping.path} does not fit the robot: {fault}")
+                self.graph_fault = fault
+                self._answer_safe(command, "mismatch", now, fault)
+            self.graph_fault = fault
+        max_age, last = command.mapping.max_age, self.inputs.last_arrival_ns
+        if max_age is None or last is None:
+            return
+        silent = (now - last) * 1e-9
+        if self.silent_safe_ns is not None and self.silent_safe_ns < last:
+            self.silent_safe_ns = None  # observations came again: the next silence is a new one
+        if silent > max_age and self.silent_safe_ns is None:  # once per silence: the driver holds it
+            self.silent_safe_ns = now
+            self._answer_safe(command, "silent", now, f"no observation for {silent:.3f}s (max_age {max_age:g}s)")
 
     def _guarded(self, callback: Callable[..., None]) -> Callable[..., None]:
         """``callback`` with any exception counted and logged (throttled) instead of ending the
@@ -349,9 +541,18 @@ class PolicyNode(Node):
     def on_mapped_observation(self, obs: np.ndarray, stamp_ns: int) -> None:
         """Answer a robot observation with the greedy action's command, or the safe command."""
         start = time.perf_counter()
+        if self.done.done():
+            return
         command, values_of = self.command, self.member_values  # one table for the whole answer
         mapping = command.mapping
+        if not self.serving:  # the start ends once a message fits and the command reaches a subscriber
+            self.serving = command.publisher.get_subscription_count() > 0
+        self.message_fault = None
+        self.answered_stamp_ns = stamp_ns
         age = (now_ns(self) - stamp_ns) * 1e-9
+        if self.graph_fault is not None:
+            self._answer_safe(command, "mismatch", stamp_ns, self.graph_fault)
+            return
         if mapping.max_age is not None and age > mapping.max_age:
             self._answer_safe(command, "stale", stamp_ns, f"observation {age:.3f}s old, max_age {mapping.max_age:g}s")
             return
@@ -386,6 +587,8 @@ class PolicyNode(Node):
         self.busy_seconds += time.perf_counter() - start
 
     def _answer_safe(self, command: MappedCommand, reason: str, stamp_ns: int, detail: str) -> None:
+        if self.done.done():
+            return
         self.safe[reason] += 1
         self.get_logger().warning(f"safe command ({reason}): {detail}", throttle_duration_sec=self.warn_period)
         try:
@@ -409,9 +612,48 @@ class PolicyNode(Node):
                            "disagreement_threshold": self.disagreement_threshold})
             values.update({f"safe_{k}": v for k, v in self.safe.items()})
             values.update({f"skipped {k}": v for k, v in self.inputs.skipped.items()})
-        level = DiagnosticStatus.OK if self.policy is not None else DiagnosticStatus.WARN
-        message = "serving" if self.policy is not None else "no model yet"
+            values.update({"unstamped": self.inputs.unstamped, "mapping_refused": self.mapping_refused or "none"})
+        level, message = self._state()
         self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: policy", values, level, message))
+
+
+    def _state(self) -> tuple[bytes, str]:
+        """The /diagnostics level and message: a misfit mapping or a long silence is ERROR."""
+        mapping = self.mapping
+        if mapping is not None:
+            faults = [f for f in (self.graph_fault, self.message_fault) if f]
+            if self.done.done():
+                return DiagnosticStatus.ERROR, f"mapping does not fit the robot: {self.done.result()}"
+            if faults:
+                return DiagnosticStatus.ERROR, f"mapping does not fit the robot: {'; '.join(faults)}"
+            last = self.inputs.last_arrival_ns
+            if mapping.max_age is not None and last is not None:
+                silent = (now_ns(self) - last) * 1e-9
+                if silent > mapping.max_age:
+                    level = DiagnosticStatus.ERROR if silent > SILENT_ERROR_FACTOR * mapping.max_age \
+                        else DiagnosticStatus.WARN
+                    return level, f"no observation for {silent:.2f}s (max_age {mapping.max_age:g}s): safe command"
+        if self.policy is None:
+            return DiagnosticStatus.WARN, "no model yet"
+        if mapping is not None and not self.serving:
+            return DiagnosticStatus.WARN, f"waiting for a first observation on {', '.join(x.topic for x in mapping.inputs)}"
+        return DiagnosticStatus.OK, "serving"
+
+
+def retyped(old, new) -> bool:
+    """Whether ``new`` maps a topic of ``old`` with another type: one participant cannot hold both,
+    so such a mapping replaces the old one at once (and is checked as it serves).
+    """
+    types = {x.topic: x.type_name for x in old.inputs} | {old.command.topic: old.command.type_name}
+    return any(types.get(topic, kind) != kind for topic, kind in
+               [(x.topic, x.type_name) for x in new.inputs] + [(new.command.topic, new.command.type_name)])
+
+
+class PendingMapping:
+    """A live mapping being checked against the robot: its command side and, for new topics, its inputs."""
+
+    def __init__(self, mapping, command: MappedCommand, inputs: MappedInputs | None) -> None:
+        self.mapping, self.command, self.inputs = mapping, command, inputs
 
 
 def main(args: list[str] | None = None) -> int:

@@ -10,7 +10,10 @@ rclpy; this module is the rclpy side of it, so ``policy_node`` and the robot-mod
 - ``MappedInputs``: one subscription per observation topic of a mapping, approximate time
   synchronisation when there are several (``cq2l_ros.robot.sync``), and the observation vector
   with the stamp it was measured at; a message that lacks a mapped joint or field is counted
-  and skipped.
+  and skipped. An unset header stamp (0) falls back to the receive time, with one warning per
+  topic.
+- ``graph_mismatches``: the mapped topics whose publishers (inputs) or subscribers (command) in
+  the ROS graph have another type than the mapping's.
 - ``MappedCommand``: the command publisher, one message per action plus the safe command,
   built once; each answer carries the stamp of the observation it answers when the command
   type has a header. One object per mapping, so a live change swaps it whole.
@@ -104,19 +107,34 @@ class MappedInputs:
     input, one per synchronised set with several (on header stamps when every input has a
     header, else on arrival times by the node clock, as ``RobotMapping.sync_on_headers`` says).
     ``stamp_ns`` is the oldest header stamp of the set (an observation is as old as its oldest
-    part), or the arrival time when no input has a header. ``skipped`` counts the messages (or
-    sets) the mapping could not use, by the topic and field that was missing.
+    part), or the arrival time when no input has a header; a message whose header stamp is unset
+    (0) is stamped with its arrival time instead (``unstamped`` counts them; one warning per
+    topic). ``skipped`` counts the messages (or sets) the mapping could not use, by the topic and
+    field that was missing, and hands each to ``on_skip(error)``. ``last_arrival_ns`` is the node
+    clock's time of the newest message on any input (None before the first).
+
+    ``candidate``: a mapping of the same inputs waiting to take over. Each message is then built
+    by it first; ``on_candidate(mapping, error)`` is told whether it could (error None: the
+    candidate is now ``mapping`` and serves this message) or not (the candidate is dropped and
+    the current mapping serves).
 
     A single input is read with depth 1: a controller answers the newest sample, never a
     backlog; several keep ``sync.queue_size`` each for the synchroniser.
     """
 
     def __init__(self, node: Node, mapping: RobotMapping, on_observation: Callable[[np.ndarray, int], None],
-                 warn_period: float = 5.0, guard: Callable[[Callable], Callable] | None = None) -> None:
+                 warn_period: float = 5.0, guard: Callable[[Callable], Callable] | None = None,
+                 on_skip: Callable[[SkipMessage], None] | None = None) -> None:
         self.node, self.mapping, self.on_observation = node, mapping, on_observation
+        self.on_skip = on_skip
         self.warn_period = warn_period
         self.skipped: dict[str, int] = {}
         self.received = 0
+        self.unstamped = 0
+        self._unstamped_topics: set[str] = set()
+        self.last_arrival_ns: int | None = None
+        self.candidate: RobotMapping | None = None
+        self.on_candidate: Callable[[RobotMapping, SkipMessage | None], None] | None = None
         topics = [spec.topic for spec in mapping.inputs]
         self.sync = None
         depth = 1
@@ -140,31 +158,79 @@ class MappedInputs:
     def _callback(self, topic: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
             self.received += 1
+            arrival = now_ns(self.node)
+            self.last_arrival_ns = arrival
+            stamp = self._stamp(topic, msg, arrival)
             if self.sync is None:
-                self._observe({topic: msg})
+                self._observe({topic: msg}, [stamp])
                 return
-            stamp = stamp_of(msg) if self.on_headers else None
-            matched = self.sync.add(topic, stamp if stamp is not None else now_ns(self.node), msg)
+            matched = self.sync.add(topic, stamp if self.on_headers else arrival, (msg, stamp))
             if matched is not None:
-                self._observe(matched)
+                self._observe({t: m for t, (m, _) in matched.items()}, [s for m, s in matched.values()])
 
         return callback
 
-    def _observe(self, messages: dict[str, Any]) -> None:
-        try:
-            obs = self.mapping.observation(messages)
-        except SkipMessage as err:
-            key = " ".join(err.key) if err.key else err.reason
-            self.skipped[key] = self.skipped.get(key, 0) + 1
-            self.node.get_logger().warning(f"message skipped: {err.reason}", throttle_duration_sec=self.warn_period)
-            return
-        stamps = [s for s in map(stamp_of, messages.values()) if s is not None]
-        self.on_observation(obs, min(stamps) if stamps else now_ns(self.node))
+    def _stamp(self, topic: str, msg: Any, arrival: int) -> int:
+        """The header stamp of ``msg``; its arrival time if it has no header or an unset (0) stamp."""
+        stamp = stamp_of(msg)
+        if stamp is None:
+            return arrival
+        if stamp == 0:
+            self.unstamped += 1
+            if topic not in self._unstamped_topics:  # once per topic: a driver that never stamps says so once
+                self._unstamped_topics.add(topic)
+                self.node.get_logger().warning(f"{topic}: header stamp unset (0); using the receive time instead")
+            return arrival
+        return stamp
+
+    def _observe(self, messages: dict[str, Any], stamps: list[int]) -> None:
+        obs = None
+        candidate = self.candidate
+        if candidate is not None:
+            self.candidate = None
+            try:
+                obs = candidate.observation(messages)
+            except SkipMessage as err:
+                self.on_candidate(candidate, err)
+            else:
+                self.mapping = candidate
+                self.on_candidate(candidate, None)
+        if obs is None:
+            try:
+                obs = self.mapping.observation(messages)
+            except SkipMessage as err:
+                key = " ".join(err.key) if err.key else err.reason
+                self.skipped[key] = self.skipped.get(key, 0) + 1
+                self.node.get_logger().warning(f"message skipped: {err.reason}",
+                                               throttle_duration_sec=self.warn_period)
+                if self.on_skip is not None:
+                    self.on_skip(err)
+                return
+        self.on_observation(obs, min(stamps))
 
     @property
     def skipped_total(self) -> int:
         """Messages (or synchronised sets) skipped, all reasons."""
         return sum(self.skipped.values())
+
+
+def graph_mismatches(node: Node, mapping: RobotMapping) -> list[str]:
+    """One line per endpoint in the ROS graph whose type disagrees with ``mapping``: a publisher
+    of an observation topic, or a subscriber of the command topic, of another type.
+    """
+    problems = []
+    checks = [(spec.topic, spec.type_name, "published", node.get_publishers_info_by_topic) for spec in mapping.inputs]
+    checks.append((mapping.command.topic, mapping.command.type_name, "subscribed", node.get_subscriptions_info_by_topic))
+    for topic, wanted, verb, endpoints in checks:
+        name = node.resolve_topic_name(topic)
+        for info in endpoints(name):
+            if info.topic_type != wanted:
+                known = "_UNKNOWN_" not in info.node_name  # the endpoint is discovered before its node
+                who = f" by {info.node_namespace.rstrip('/')}/{info.node_name}" if known else ""
+                line = f"{name} is {verb} as {info.topic_type}{who}, the mapping has {wanted}"
+                if line not in problems:
+                    problems.append(line)
+    return problems
 
 
 def same_inputs(a: RobotMapping, b: RobotMapping) -> bool:
