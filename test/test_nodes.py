@@ -454,3 +454,58 @@ def test_run_reports_only_construction_errors_as_start_up_errors():
     code, err = _run_node("spin")
     assert code == 1
     assert "run time" in err and "a run-time value error" in err and "Traceback" in err
+
+
+def test_trainer_exits_when_done_or_keeps_serving_its_last_model(tmp_path):
+    """exit_when_done: the process ends (code 0) after max_updates with the last model delivered
+    and the checkpoint written; by default it stays up, and a policy that comes later gets the model.
+    """
+    import subprocess
+    import sys
+
+    from cq2l_ros.resources import BUNDLED_BAG
+
+    graph = Graph()
+    models = []
+    listener = graph.node("listener")
+    listener.create_subscription(String, "cq2l/policy_model", lambda m: models.append(m.data), MODEL_QOS)
+    procs = []
+    try:
+        for exit_when_done in (True, False):
+            ckpt_dir = tmp_path / f"ckpt_{exit_when_done}"
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "cq2l_ros.nodes.trainer_node", "--ros-args", "-p", f"bags:=['{BUNDLED_BAG}']",
+                 "-p", "min_transitions:=100", "-p", "max_updates:=40", "-p", "publish_every:=1000", "-p",
+                 f"checkpoint_dir:={ckpt_dir}", "-p", "subscribe:=false", "-p", f"exit_when_done:={exit_when_done}"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            procs.append(proc)
+            count = len(models)
+            if exit_when_done:
+                assert graph.spin_until(lambda p=proc: p.poll() is not None, 120), "the trainer did not exit"
+                assert proc.returncode == 0, proc.stderr.read()[-2000:]
+                assert "exiting (exit_when_done)" in proc.stderr.read()
+            else:
+                assert graph.spin_until(lambda n=count: len(models) > n, 120)
+                graph.spin_for(2.0)
+                assert proc.poll() is None  # still up, serving the model
+                late = graph.node("late_policy")
+                late_models = []
+                late.create_subscription(String, "cq2l/policy_model", lambda m, out=late_models: out.append(m.data),
+                                         MODEL_QOS)
+                assert graph.spin_until(lambda out=late_models: out, 10)  # transient_local: a late policy gets it
+            assert graph.spin_until(lambda n=count: len(models) > n, 10)  # the last model reached the listener
+            assert json.loads(models[-1])["metadata"]["updates"] == 40
+            assert Checkpoint.load(ckpt_dir / "checkpoint.json").metadata["updates"] == 40
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait(15)
+        graph.close()
+
+
+def test_trainer_refuses_exit_when_done_without_max_updates(graph):
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    with pytest.raises(ValueError, match="exit_when_done: needs max_updates > 0"):
+        TrainerNode(context=graph.context, parameter_overrides=params(exit_when_done=True))

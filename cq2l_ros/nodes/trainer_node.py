@@ -3,7 +3,11 @@
 Updates run in short time slices on a timer, so the single-threaded executor keeps serving
 the subscription between slices. Every ``publish_every`` updates the model goes out on
 ``cq2l/policy_model`` (transient_local); every ``checkpoint_every`` updates, and on shutdown,
-a checkpoint is written atomically (a failed write is counted, logged and survived);
+a checkpoint is written atomically (a failed write is counted, logged and survived). At
+``max_updates`` training stops with a last model and checkpoint; the node then keeps serving that
+model on ``cq2l/policy_model`` (transient_local: a policy that starts later still gets it) until
+stopped, or with ``exit_when_done`` exits (code 0) once every matched subscriber has acknowledged
+the last model (waiting at most ``EXIT_ACK_TIMEOUT`` seconds);
 ``resume`` continues from it (optimiser state included): learner parameters that differ from
 the checkpoint's config are applied and logged, a linear schedule is re-planned to end at
 ``max_updates``, and settings fixed at the start (encoding, layers, seed, ...) are refused.
@@ -27,7 +31,9 @@ import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray, String
 
 from cq2l_ros import protocol
@@ -58,6 +64,8 @@ CHECKPOINT_NAME = "checkpoint.json"
 HELD_OUT_CAPACITY = 5000
 #: ROS parameters cannot be null: this value of an integer setting means ``None`` (n_layers: the environment's).
 UNSET_INT = 0
+#: Seconds exit_when_done waits for the matched subscribers to acknowledge the last model.
+EXIT_ACK_TIMEOUT = 5.0
 
 
 def learner_setting_params(base: LearnerConfig) -> tuple[Param, ...]:
@@ -105,6 +113,9 @@ TRAINER_PARAMETERS = (
           attribute="min_transitions"),
     Param("max_updates", 0, "stop training after this many updates (0: never); a linear lr_schedule ends here",
           minimum=0, attribute="max_updates"),
+    Param("exit_when_done", False, "exit (code 0) when max_updates is reached, after the last model and checkpoint "
+          "are out (false: keep serving the last model on cq2l/policy_model until stopped)",
+          attribute="exit_when_done"),
     Param("publish_every", 1000, "updates between model messages", minimum=1, live=True, attribute="publish_every"),
     Param("checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)"),
     Param("checkpoint_every", 1000, "updates between checkpoints", minimum=1, live=True,
@@ -147,6 +158,9 @@ class TrainerNode(Node):
         env_id, bags, capacity, ckpt_dir = values["env_id"], values["bags"], values["capacity"], values["checkpoint_dir"]
         resume, period, holdout_fraction = values["resume"], values["diagnostics_period"], values["holdout_fraction"]
 
+        if self.exit_when_done and not self.max_updates:
+            raise ValueError("parameter exit_when_done: needs max_updates > 0 (training never ends otherwise)")
+        self.done = Future()  # completed at max_updates with exit_when_done: run() then returns
         given = self._given_task(values)
         bag_contents = None
         if bags:  # read before the task is settled: their metadata may name it
@@ -361,7 +375,15 @@ class TrainerNode(Node):
         self.publish_model()
         if self.learner.updates != self.last_attempt:  # not just written (or just failed) in this slice
             self.save_checkpoint()
-        self.get_logger().info(f"training finished: {self.learner.updates} updates")
+        if not self.exit_when_done:
+            self.get_logger().info(f"training finished: {self.learner.updates} updates; serving the last model on "
+                                   f"{MODEL_TOPIC} until stopped")
+            return
+        acked = self.model_pub.wait_for_all_acked(Duration(seconds=EXIT_ACK_TIMEOUT))
+        self.get_logger().info(f"training finished: {self.learner.updates} updates; exiting (exit_when_done)"
+                               + ("" if acked else f"; a subscriber did not acknowledge the last model in "
+                                  f"{EXIT_ACK_TIMEOUT:g}s"))
+        self.done.set_result(self.learner.updates)
 
     def publish_model(self) -> bool:
         """The current policy on cq2l/policy_model (no optimiser state), unless the deployment
