@@ -40,8 +40,8 @@ class LaunchConfiguration(Stand):
         return context.launch_configurations[self.args[0]]
 
 
-def launch_nodes(monkeypatch, arguments: dict[str, str]) -> list[dict]:
-    """The keyword arguments of every ``launch_ros.actions.Node`` the launch file makes."""
+def launch_nodes(monkeypatch, arguments: dict[str, str], launch_file: Path = LAUNCH_FILE) -> list[dict]:
+    """The keyword arguments of every ``launch_ros.actions.Node`` ``launch_file`` makes."""
     modules = {
         "launch": {"LaunchDescription": Stand},
         "launch.actions": {"DeclareLaunchArgument": Stand, "OpaqueFunction": Stand},
@@ -55,7 +55,7 @@ def launch_nodes(monkeypatch, arguments: dict[str, str]) -> list[dict]:
         module = types.ModuleType(name)
         module.__dict__.update(attrs)
         monkeypatch.setitem(sys.modules, name, module)
-    spec = importlib.util.spec_from_file_location("cq2l_pipeline_launch", LAUNCH_FILE)
+    spec = importlib.util.spec_from_file_location(launch_file.stem.replace(".", "_"), launch_file)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     entities = module.generate_launch_description().args[0]
