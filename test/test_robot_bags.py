@@ -151,9 +151,12 @@ def test_robot_bag_becomes_the_expected_transitions(robot_bag):
     assert summary.messages == {"joint_states": 60, "cmd": 59, "episode": 3}
     assert summary.skipped == {"joint_states: position.pole": 1}  # the message lacking the pole: counted, skipped
     assert summary.observations == 59 and summary.unsynchronised == 0
-    # 58 pairs: 2 across a reset, 1 without a command, 1 beyond the tolerance.
-    assert (summary.reset, summary.no_command, summary.beyond_tolerance, summary.dropped) == (2, 1, 1, 4)
+    # 58 pairs: 2 reset jumps, 1 beyond the tolerance, 1 across the skipped message (a gap: two ticks).
+    assert (summary.reset, summary.no_command, summary.beyond_tolerance, summary.gaps, summary.dropped) == (2, 0, 1, 1, 4)
     assert summary.commands == 59 and summary.commands_matched == 54 and summary.superseded == 1
+    assert (summary.windows_without_command, summary.windows_with_several, summary.resets) == (1, 1, 2)
+    assert summary.time_base == "header stamps" and summary.period_source == "estimated"
+    assert summary.period_s == pytest.approx(0.02, abs=0.001) and summary.clock_offset_ms == pytest.approx(1.0)
     assert (summary.transitions, summary.terminated, summary.truncated, summary.episodes) == (54, 1, 1, 3)
     assert len(transitions) == 54 and transitions.obs_dim == 4
     assert [b - a for a, b in transitions.episode_bounds()] == [16, 14, 24]
@@ -162,18 +165,17 @@ def test_robot_bag_becomes_the_expected_transitions(robot_bag):
     np.testing.assert_allclose(transitions.next_obs[0], state(1))
     assert transitions.actions[:4].tolist() == [0, 1, 0, 1] and transitions.rewards[0] == 1.0
     starts = [row.tolist() for row in transitions.obs]
-    across = starts.index(pytest.approx(state(NO_POLE - 1)))
-    np.testing.assert_allclose(transitions.next_obs[across], state(NO_POLE + 1))
-    assert transitions.actions[across] == (NO_POLE - 1) % 2
-    assert transitions.rewards[across] == pytest.approx(1.0 - 0.011)
+    assert state(NO_POLE - 1) not in starts  # two ticks, two commands: no one-step transition
     truncated = int(np.flatnonzero(transitions.truncated)[0])
     np.testing.assert_allclose(transitions.next_obs[truncated], state(19))
     terminal = int(np.flatnonzero(transitions.terminated)[0])
     np.testing.assert_allclose(transitions.next_obs[terminal], state(TERMINAL))
     assert terminal + 1 == transitions.episode_bounds()[1][1]
-    assert state(BEYOND) not in starts and state(NO_COMMAND) not in starts
-    two = starts.index(pytest.approx(state(TWO_COMMANDS)))
-    assert transitions.actions[two] == 0  # the first command after the observation is the executed one
+    assert state(BEYOND) not in starts
+    # Zero-order hold: a window without a command executes the one held (step NO_COMMAND - 1's) ...
+    assert transitions.actions[starts.index(pytest.approx(state(NO_COMMAND)))] == (NO_COMMAND - 1) % 2
+    # ... and of two commands before the next tick, the newer one is applied.
+    assert transitions.actions[starts.index(pytest.approx(state(TWO_COMMANDS)))] == 1
     assert np.all(np.diff(summary.times_ns) > 0) and summary.times_ns[0] > 1_600_000_000 * 10**9
 
 
@@ -255,6 +257,7 @@ def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_pa
     assert args.func(args) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["transitions"] == 54 and printed["dropped"] == 4 and printed["skipped_total"] == 1
+    assert printed["windows_without_command"] == 1 and printed["resets"] == 2
     contents = read_bag(out, n_actions=2)
     expected, _ = read_robot_bag(robot_bag, RobotMapping.from_dict(MAPPING))
     np.testing.assert_allclose(contents.transitions.to_rows(), expected.to_rows())

@@ -51,10 +51,40 @@ by Euclidean distance over the numeric fields the table names; beyond ``toleranc
 none; default: half the smallest distance between two actions), ``safe`` (fields of the command
 sent when the policy may not act; default ``{}``, the all-zero message).
 
-``reward`` (required) and ``done`` (optional; absent: no terminal states) are expressions over
-``x<i>``, ``nx<i>`` and the field names (:mod:`cq2l_ros.robot.expressions`).
-``episode`` (optional): ``topic`` and ``type`` of a topic whose ``data`` changes when a new
-episode starts (``std_msgs/msg/UInt32``, ``Int32``, ...).
+``observation.period``: the robot's control period in seconds (one tick); absent: estimated
+from the log (the median spacing of the observations' times).
+
+``command.applied`` (optional): where the robot reports the command it really applied, preferred
+to pairing the command topic whenever it is mapped: ``{topic, type, field, scale}``, ``field``
+a number of that type (``effort.<joint>`` of the ``JointState`` input itself, or ``data`` of an
+echo topic such as ``std_msgs/msg/Float64``), ``scale`` (default 1) the applied value per unit of
+the command (``field / scale`` is matched to the action table, which must then set exactly one
+numeric field). ``command.hold_timeout`` (optional, seconds): a driver that stops holding a
+command that old (a command timeout) applies its safe command instead; absent: held until the
+next one (zero-order hold).
+
+``reward`` (required) is an expression over ``x<i>``, ``nx<i>`` and the field names
+(:mod:`cq2l_ros.robot.expressions`), or a topic the robot reports it on: ``{topic, type,
+field}`` (``field`` default ``data``, a number: ``std_msgs/msg/Float32``, ``Float64``, ...).
+``done`` (optional; absent: no terminal states from expressions) is an expression.
+``episode`` (optional): a topic marking episode boundaries, ``topic``, ``type``, ``field``
+(default ``data``) and ``kind``:
+
+- ``counter`` (default for an integer field, e.g. ``std_msgs/msg/UInt32``): a change of value
+  means a new episode began;
+- ``end`` (default for a ``bool`` field, e.g. ``std_msgs/msg/Bool`` published every step): a
+  true value marks the step it is published with as the episode's last step; a false value
+  marks nothing (a change of value is no boundary);
+- ``reset`` (default for a type without the field, e.g. ``std_msgs/msg/Empty``): every message
+  means the robot reset; the next observation is a new episode's first.
+
+``final_state`` (``published``, the default, or ``omitted``): whether the robot publishes the
+state its last step ends in before it resets (some drivers publish the next episode's first
+state instead). An episode's end is a truncation when its steps reach ``max_steps`` or its
+duration reaches ``time_limit`` seconds (either optional), else terminal for an ``end`` flag or
+a true ``done``; an episode that ends only by a ``counter`` or ``reset`` boundary is truncated
+unless ``done`` says terminal. :mod:`cq2l_ros.robot.transitions` says which step each message
+marks.
 
 Every problem is a :class:`MappingError` whose one-line message names the key, e.g.
 ``observation.inputs[0].fields[1]: unknown field 'positon' of sensor_msgs/msg/JointState``.
@@ -257,6 +287,37 @@ class TopicSpec:
     type_name: str
 
 
+@dataclass(frozen=True)
+class TopicField:
+    """One number taken from each message of a topic (a reward, an applied command)."""
+
+    topic: str
+    type_name: str
+    field: FieldPath
+    scale: float = 1.0
+
+    def value(self, msg: Any) -> float:
+        """The field of ``msg`` divided by ``scale``; ``SkipMessage`` if the message lacks it."""
+        return float(_get(msg, self.field, self.topic)) / self.scale
+
+
+EPISODE_KINDS = ("counter", "end", "reset")
+FINAL_STATES = ("published", "omitted")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Episode boundaries from a topic (see the module docstring)."""
+
+    topic: str
+    type_name: str
+    kind: str  # one of EPISODE_KINDS
+    field: FieldPath | None  # None for kind "reset" on a type without the field
+    final_state: str = "published"
+    max_steps: int | None = None
+    time_limit: float | None = None
+
+
 def _number(value: Any, key: str, positive: bool = False, integer: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise MappingError(f"{key}: must be a finite number, got {value!r}")
@@ -285,11 +346,58 @@ def _topic(value: Any, key: str) -> str:
     return value
 
 
+def topic_field(obj: Any, key: str, typestore: Any, scale: bool = False) -> TopicField:
+    """A ``{topic, type, field[, scale]}`` section (``field`` default ``data``): one number per message."""
+    allowed = ("topic", "type", "field", "scale") if scale else ("topic", "type", "field")
+    spec = _section(obj, key, allowed, ("topic", "type"))
+    type_name = normalise_type(spec["type"], f"{key}.type", typestore)
+    path = resolve_field(type_name, spec.get("field", "data"), f"{key}.field", typestore)
+    if path.base not in NUMERIC:
+        raise MappingError(f"{key}.field: type mismatch: {path.text!r} of {type_name} is not a number")
+    factor = float(_number(spec.get("scale", 1.0), f"{key}.scale"))
+    if factor == 0:
+        raise MappingError(f"{key}.scale: must not be 0")
+    return TopicField(_topic(spec["topic"], f"{key}.topic"), type_name, path, factor)
+
+
+def episode_spec(obj: Any, typestore: Any) -> EpisodeSpec:
+    """The ``episode`` section (see the module docstring)."""
+    spec = _section(obj, "episode", ("topic", "type", "field", "kind", "final_state", "max_steps", "time_limit"),
+                    ("topic", "type"))
+    type_name = normalise_type(spec["type"], "episode.type", typestore)
+    names = dict(_fields_of(type_name, typestore))
+    path: FieldPath | None = None
+    if "field" in spec or "data" in names:
+        key = "episode.field" if "field" in spec else "episode.type"
+        path = resolve_field(type_name, spec.get("field", "data"), key, typestore)
+        if path.base not in NUMERIC:
+            raise MappingError(f"{key}: type mismatch: the {path.text} of {type_name} must be a number or "
+                               "a bool (e.g. std_msgs/msg/UInt32, std_msgs/msg/Bool)")
+    default = "reset" if path is None else "end" if path.base == "bool" else "counter"
+    kind = spec.get("kind", default)
+    if kind not in EPISODE_KINDS:
+        raise MappingError(f"episode.kind: must be one of {', '.join(EPISODE_KINDS)}, got {kind!r}")
+    if kind != "reset" and path is None:
+        raise MappingError(f"episode.kind: {kind!r} needs a field; {type_name} has none (use kind: reset)")
+    final_state = spec.get("final_state", "published")
+    if final_state not in FINAL_STATES:
+        raise MappingError(f"episode.final_state: must be one of {', '.join(FINAL_STATES)}, got {final_state!r}")
+    max_steps = spec.get("max_steps")
+    if max_steps is not None:
+        max_steps = int(_number(max_steps, "episode.max_steps", positive=True, integer=True))
+    time_limit = spec.get("time_limit")
+    if time_limit is not None:
+        time_limit = float(_number(time_limit, "episode.time_limit", positive=True))
+    return EpisodeSpec(_topic(spec["topic"], "episode.topic"), type_name, kind, path, final_state, max_steps,
+                       time_limit)
+
+
 class CommandTable:
     """Action index -> command message fields, nearest-action matching and the safe command."""
 
     def __init__(self, obj: Any, typestore: Any) -> None:
-        spec = _section(obj, "command", ("topic", "type", "actions", "tolerance", "safe"), ("topic", "type", "actions"))
+        spec = _section(obj, "command", ("topic", "type", "actions", "tolerance", "safe", "applied", "hold_timeout"),
+                        ("topic", "type", "actions"))
         self.topic = _topic(spec["topic"], "command.topic")
         self.type_name = normalise_type(spec["type"], "command.type", typestore)
         actions = spec["actions"]
@@ -315,6 +423,22 @@ class CommandTable:
             for j in range(i):
                 if np.array_equal(a, self._vectors[j]):
                     raise MappingError(f"command.actions[{i}]: the same command as command.actions[{j}]")
+        hold = spec.get("hold_timeout")
+        self.hold_timeout = None if hold is None else float(_number(hold, "command.hold_timeout", positive=True))
+        self.applied: TopicField | None = None
+        if spec.get("applied") is not None:
+            if self._vectors[0].shape != (1,):
+                raise MappingError("command.applied: needs an action table that sets exactly one numeric field "
+                                   f"(it sets {', '.join(self.match_fields) or 'none'})")
+            self.applied = topic_field(spec["applied"], "command.applied", typestore, scale=True)
+
+    def nearest_value(self, value: float) -> int | None:
+        """Index of the action nearest to a one-number command ``value`` (an applied command), or None."""
+        if not math.isfinite(value):
+            return None
+        distances = [abs(value - float(v[0])) for v in self._vectors]
+        best = int(np.argmin(distances))
+        return best if distances[best] <= self.tolerance else None
 
     def _check_fields(self, obj: Any, key: str, typestore: Any) -> dict[str, Any]:
         if not isinstance(obj, Mapping):
@@ -369,7 +493,8 @@ class RobotMapping:
         typestore = typestore or jazzy_typestore()
         spec = _section(obj, "", TOP_KEYS, ("observation", "command", "reward"))
         self.source: dict[str, Any] = dict(obj)
-        observation = _section(spec["observation"], "observation", ("inputs", "sync", "max_age"), ("inputs",))
+        observation = _section(spec["observation"], "observation", ("inputs", "sync", "max_age", "period"),
+                               ("inputs",))
         inputs = observation["inputs"]
         if not isinstance(inputs, list) or not inputs:
             raise MappingError("observation.inputs: must be a non-empty list of topics")
@@ -389,24 +514,35 @@ class RobotMapping:
         )
         max_age = observation.get("max_age")
         self.max_age = None if max_age is None else float(_number(max_age, "observation.max_age", positive=True))
+        period = observation.get("period")
+        self.period = None if period is None else float(_number(period, "observation.period", positive=True))
         self.command = CommandTable(spec["command"], typestore)
         if self.command.topic in topics:
             raise MappingError(f"command.topic: {self.command.topic!r} is an observation input too")
         names = self.expression_names()
+        #: The reward as a topic's field (None: the expression ``reward``).
+        self.reward_topic: TopicField | None = None
+        self.reward: Expression | None = None
         try:
-            self.reward = Expression.parse(spec["reward"], names, "reward")
+            if isinstance(spec["reward"], Mapping):
+                self.reward_topic = topic_field(spec["reward"], "reward", typestore)
+            else:
+                self.reward = Expression.parse(spec["reward"], names, "reward")
             self.done = None if spec.get("done") is None else Expression.parse(spec["done"], names, "done")
         except ExpressionError as err:
             raise MappingError(str(err)) from None
-        self.episode: TopicSpec | None = None
+        self.episode: EpisodeSpec | None = None
         if spec.get("episode") is not None:
-            episode = _section(spec["episode"], "episode", ("topic", "type"), ("topic", "type"))
-            type_name = normalise_type(episode["type"], "episode.type", typestore)
-            data = resolve_field(type_name, "data", "episode.type", typestore)
-            if data.base not in NUMERIC:
-                raise MappingError(f"episode.type: type mismatch: the data of {type_name} must be a number (e.g. "
-                                   "std_msgs/msg/UInt32)")
-            self.episode = TopicSpec(_topic(episode["topic"], "episode.topic"), type_name)
+            self.episode = episode_spec(spec["episode"], typestore)
+        applied = self.command.applied
+        if applied is not None:
+            same = [x for x in self.inputs if x.topic == applied.topic]
+            if same and same[0].type_name != applied.type_name:
+                raise MappingError(f"command.applied.type: {applied.topic!r} is an observation input of type "
+                                   f"{same[0].type_name}, not {applied.type_name}")
+            if applied.topic == self.command.topic:
+                raise MappingError(f"command.applied.topic: {applied.topic!r} is the command topic itself; name the "
+                                   "topic the robot reports the applied command on")
 
     def _input(self, item: Any, key: str, typestore: Any) -> ObservationInput:
         spec = _section(item, key, ("topic", "type", "fields"), ("topic", "type", "fields"))
