@@ -178,7 +178,7 @@ def read_robot_logs(args: argparse.Namespace, task: Any):
                            f"the mapping {args.mapping} (it gives {mapping.obs_dim} and {mapping.n_actions})")
         for bag in args.bags:
             transitions, summary = read_robot_bag(bag, mapping)
-            print(f"cq2l: {bag}: {summary.line()}", file=sys.stderr)
+            print(f"cq2l: {bag}: {summary.line()}; {summary.ambiguity_line()}", file=sys.stderr)
             if not len(transitions):
                 raise CliError(f"{bag}: no transitions through {args.mapping}")
             parts.append(transitions)
@@ -261,8 +261,10 @@ def cmd_info(args: argparse.Namespace) -> int:
         "env_id": env_id, "task": args.resolved_task.to_dict(), "transitions": len(data), "episodes": len(returns),
         "mean_return": float(np.mean(returns)), "max_return": float(np.max(returns)),
         "min_return": float(np.min(returns)),
+        "terminated": int(data.terminated.sum()), "truncated": int(data.truncated.sum()),
     }
-    _emit(args, info, f"{env_id}: {described}; {len(returns)} episodes, return mean {info['mean_return']:.1f} "
+    _emit(args, info, f"{env_id}: {described}; {len(returns)} episodes ({info['terminated']} terminal, "
+          f"{info['truncated']} truncated), return mean {info['mean_return']:.1f} "
           f"min {info['min_return']:.0f} max {info['max_return']:.0f}")
     return 0
 

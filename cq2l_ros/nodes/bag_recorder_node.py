@@ -15,8 +15,12 @@ Two modes, by the parameter ``topics``:
   last 1000. A publisher that comes later with a weaker QoS is not matched: start the robot first.
 
 Messages are stored as received (CDR bytes, from ``raw=True`` subscriptions), stamped with the
-node clock on arrival (ROS time: sim time from ``/clock`` with ``use_sim_time``; before the first
-``/clock`` message that time is zero), made strictly increasing. The publishers' offered QoS
+middleware's reception time (``MessageInfo.received_timestamp``, taken when the message reached
+the process, so a recorder whose callbacks run late on a loaded machine still logs when each
+message came), or, with ``use_sim_time`` or a middleware that gives none, the node clock on
+arrival (ROS time: sim time from ``/clock``; before the first ``/clock`` message that time is
+zero). Callbacks may run out of reception order across topics, so messages wait
+``REORDER_WINDOW`` seconds and are written in stamp order, made strictly increasing. The publishers' offered QoS
 goes into the bag's metadata, and so does the task (``task_file``, or ``obs_dim`` and
 ``n_actions``) under "task", the key ``cq2l collect`` writes, so ``cq2l train`` needs no task
 flags for the bag. The bag appears under its name only when
@@ -26,6 +30,7 @@ never looks complete.
 
 from __future__ import annotations
 
+import heapq
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -69,6 +74,8 @@ def rosbags_qos(profile):
 GRAPH_POLL_PERIOD = 0.05
 #: History of each typed subscription: slack for a burst while the writer is busy.
 RECORD_DEPTH = 1000
+#: Typed messages are held this long (seconds of stamps) and written in stamp order.
+REORDER_WINDOW = 0.25
 
 
 def recording_qos(offered: list[QoSProfile]) -> QoSProfile:
@@ -208,7 +215,8 @@ class BagRecorderNode(Node):
         self._check_limit()
 
     def _check_limit(self) -> None:
-        if self.max_messages and self.writer is not None and self.writer.messages >= self.max_messages \
+        taken = sum(self.counts.values()) if self.topic_entries else self.writer.messages if self.writer else 0
+        if self.max_messages and self.writer is not None and taken >= self.max_messages \
                 and not self.done.done():
             self.done.set_result(None)
 
@@ -235,6 +243,9 @@ class BagRecorderNode(Node):
         self.types: dict[str, str] = {}
         self.offered: dict[str, Any] = {}  # topic -> the rosbags QoS of its first publisher (bag metadata)
         self.counts: dict[str, int] = {}
+        self._pending: list[tuple[int, int, str, bytes]] = []  # (stamp, arrival, topic, CDR) not yet written
+        self._sequence = 0
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self._discover()
         self.create_timer(GRAPH_POLL_PERIOD, self._discover)
         self.get_logger().info(f"recording {', '.join(self.wanted)} to {self.output} ({self.storage})")
@@ -280,7 +291,7 @@ class BagRecorderNode(Node):
                                    throttle_duration_sec=self.warn_period)
 
     def _recorder(self, topic: str):
-        def record(raw: bytes) -> None:
+        def record(raw: bytes, info: Any) -> None:
             if self.done.done() or self.closed is not None:  # finished: a new bag would be refused
                 return
             if self.writer is None:
@@ -289,12 +300,22 @@ class BagRecorderNode(Node):
                 except BagError as err:
                     self._fail(str(err))
                     return
-            # The node clock: ROS time, so sim time (use_sim_time and /clock) is honoured.
-            self.writer.write_raw(topic, self.get_clock().now().nanoseconds, bytes(raw))
+            stamp = 0 if self.sim_time else int(info.get("received_timestamp", 0) or 0)
+            # Else the node clock: ROS time, so sim time (use_sim_time and /clock) is honoured.
+            stamp = stamp or self.get_clock().now().nanoseconds
+            self._sequence += 1
+            heapq.heappush(self._pending, (stamp, self._sequence, topic, bytes(raw)))
+            self._flush(stamp - int(REORDER_WINDOW * 1e9))
             self.counts[topic] += 1
             self._check_limit()
 
         return record
+
+    def _flush(self, before_ns: int | None = None) -> None:
+        """Write the held typed messages stamped before ``before_ns`` (None: all), in stamp order."""
+        while self._pending and (before_ns is None or self._pending[0][0] < before_ns):
+            stamp, _, topic, raw = heapq.heappop(self._pending)
+            self.writer.write_raw(topic, stamp, raw)
 
     def _open_typed(self) -> TypedBagWriter:
         writer = TypedBagWriter(self.output, self.storage, {**self._metadata(), "topics": dict(self.types)})
@@ -318,6 +339,8 @@ class BagRecorderNode(Node):
     def on_shutdown(self) -> None:
         """Close the bag (moves it into place)."""
         if self.writer is not None:
+            if isinstance(self.writer, TypedBagWriter):
+                self._flush()
             writer, self.writer = self.writer, None
             path = writer.close()
             self.closed = writer

@@ -72,6 +72,7 @@ def cmd_robot_transitions(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=2, default=str))
     else:
         print(f"wrote {out}: {summary.line()}")
+        print(f"action labels: {summary.ambiguity_line()}")
     return 0
 
 

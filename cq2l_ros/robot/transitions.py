@@ -7,12 +7,14 @@ the recorder's receive time):
    one that lacks a mapped joint or element is counted (``skipped``) and ignored. With several
    inputs the values are synchronised (:mod:`cq2l_ros.robot.sync`, on header stamps when every
    input type has a header, else on receive times; a zero header stamp counts as none).
-   Observations are ordered by receive time (of the latest message of a set).
+   Observations are ordered by header stamp when every one has one, else by receive time (of
+   the latest message of a set).
 2. **Ticks.** Observation ``s_{t+1}`` is produced by one tick of the robot's control loop. Its
    tick time is its header stamp when every observation has one (a robot stamps its state at its
-   tick), moved onto the recorder's clock by the smallest receive-minus-stamp difference of the
-   log (transport latency is never negative, so the minimum is the clock offset plus the fastest
-   delivery; a robot on sim time is handled too); else its receive time. The control period is
+   tick); else its receive time. Stamps on another clock than the recorder's (sim time, an
+   unsynchronised computer: some receive time is before its stamp, or all are more than 50 ms
+   after) are moved onto it by the smallest receive-minus-stamp difference of the log
+   (delivery is never negative, so the minimum is the offset plus the fastest delivery). The control period is
    the mapping's ``observation.period``, else the median spacing of tick times. A pair whose
    ticks are more than 1.5 periods apart (a lost observation, the robot stepped twice) is a
    ``gap`` and dropped.
@@ -35,8 +37,8 @@ the recorder's receive time):
 
    Ambiguity, reported for every log: ``windows_without_command`` (no command received between
    the two ticks: the held one is the label), ``windows_with_several`` (the newest wins, the
-   others are ``superseded``), ``commands_near_tick`` (the label's command came within a tenth of
-   a period of the tick: recorder and driver may disagree on which side of it the command was),
+   others are ``superseded``), ``commands_near_tick`` (a command came within 0.25 ms, or a tenth of a period, of
+   the label's tick, either side: recorder and driver may disagree on which side it was),
    ``gaps``, ``resets``; with both sources, ``label_disagreements`` counts the pairs where the
    command topic would have given another label than the applied one.
 4. **Step reports** (a reward topic, an episode topic, an applied-command echo) carry no tick
@@ -84,6 +86,12 @@ from cq2l_ros.robot.expressions import ExpressionError
 from cq2l_ros.robot.mapping import MappingError, RobotMapping, SkipMessage, stamp_ns
 from cq2l_ros.robot.sync import ApproximateTimeSynchronizer
 
+#: A receive time at most this much after every header stamp: the robot stamps on the recorder's
+#: clock (one machine's, or synchronised ones) and the difference is delivery, not a clock offset.
+SAME_CLOCK_NS = 50_000_000
+#: A command this close to a tick (either side) may have reached the driver on the other side.
+NEAR_TICK_NS = 250_000
+
 
 @dataclass
 class RobotSummary:
@@ -105,7 +113,7 @@ class RobotSummary:
     superseded: int = 0  # commands replaced by a newer one before any tick applied them
     windows_without_command: int = 0  # pairs whose label is a command held from an earlier window
     windows_with_several: int = 0  # pairs with two or more commands between their ticks
-    commands_near_tick: int = 0  # labels whose command came within a tenth of a period of the tick
+    commands_near_tick: int = 0  # labels whose command came within NEAR_TICK_NS of the tick, either side
     applied_missing: int = 0  # pairs without an applied report (labelled from the command topic)
     label_disagreements: int = 0  # pairs where the command topic gives another label than the applied one
     gaps: int = 0  # pairs dropped: ticks more than 1.5 periods apart
@@ -286,8 +294,8 @@ def _ticks(summary: RobotSummary, mapping: RobotMapping, recv: np.ndarray, stamp
     if all(s is not None for s in stamps):
         header = np.asarray(stamps, dtype=np.int64)[order]
         offset = int(np.min(recv - header))
-        ticks = header + offset
-        summary.time_base, summary.clock_offset_ms = "header stamps", offset / 1e6
+        ticks = header + offset if offset < 0 or offset > SAME_CLOCK_NS else header
+        summary.time_base, summary.clock_offset_ms = "header stamps", (ticks[0] - header[0]) / 1e6
     else:
         ticks = recv.copy()
         summary.time_base = "receive times"
@@ -329,8 +337,10 @@ def _command_label(mapping: RobotMapping, summary: RobotSummary, t: int, held: n
 
 def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Transitions, RobotSummary]:
     recv_raw = np.asarray(log.obs_times, dtype=np.int64)
-    order = np.argsort(recv_raw, kind="stable")
-    recv = recv_raw[order]
+    stamped = all(x is not None for x in log.obs_stamps)
+    # In the robot's order: its stamps when it gives them (a recorder may take a late one after a newer one).
+    order = np.argsort(np.asarray(log.obs_stamps, dtype=np.int64) if stamped else recv_raw, kind="stable")
+    recv = np.maximum.accumulate(recv_raw[order])  # monotone, for attributing reports
     values = np.asarray(log.obs_values, dtype=np.float64)[order]
     ticks, period = _ticks(summary, mapping, recv, log.obs_stamps, order)
     period_ns = int(round(period * 1e9))
@@ -418,7 +428,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
             applied_of[final_omitted] = -2  # the failed state (and its effort) was never published
     spacing = np.diff(ticks)
     gap = (spacing > 1.5 * period_ns) & ~jump & ~final_omitted
-    margin = period_ns // 10
+    margin = min(NEAR_TICK_NS, period_ns // 10)
     # Episode lengths, for time limits: steps and duration since the episode's first observation.
     steps_in = np.zeros(n, dtype=np.int64)
     first_tick = np.zeros(n, dtype=np.int64)
