@@ -98,8 +98,9 @@ def synthesize_log(rate_hz: float, episodes: int, seed: int = 0, epsilon: float 
     """The driver at ``rate_hz`` ticks per second, an epsilon-PD controller answering each state,
     and a recorder, with latencies (ms): state to controller 0.2 + Exp(0.3), its compute 0.3 +
     Exp(0.5) (with ``loaded``: 15 % of answers a further Exp(3 * period / 5 ms), a busy machine),
-    command to driver 0.15 + Exp(0.15), to the recorder that plus N(0, 0.05) (both subscribers of one publication; the recorder logs reception times),
-    states to the recorder 0.1 + Exp(0.2), tick jitter N(0, 0.2). ``echo``: the driver also
+    command to driver 0.15 + Exp(0.15), to the recorder that plus N(0, 0.05) (both subscribers
+    of one publication; the recorder logs reception times), states to the recorder 0.1 +
+    Exp(0.2), tick jitter N(0, 0.2). ``echo``: the driver also
     publishes the force it applied at each tick on ``/rig/applied`` (``Float64``); ``effort``: it
     reports it as the trolley's effort in each state.
     """

@@ -156,7 +156,7 @@ def test_robot_bag_becomes_the_expected_transitions(robot_bag):
     assert summary.commands == 59 and summary.commands_matched == 54 and summary.superseded == 1
     assert (summary.windows_without_command, summary.windows_with_several, summary.resets) == (1, 1, 2)
     assert summary.time_base == "header stamps" and summary.period_source == "estimated"
-    assert summary.period_s == pytest.approx(0.02, abs=0.001) and summary.clock_offset_ms == pytest.approx(1.0)
+    assert summary.period_s == pytest.approx(0.02, abs=0.001) and summary.clock_offset_ms == 0.0  # one clock
     assert (summary.transitions, summary.terminated, summary.truncated, summary.episodes) == (54, 1, 1, 3)
     assert len(transitions) == 54 and transitions.obs_dim == 4
     assert [b - a for a, b in transitions.episode_bounds()] == [16, 14, 24]

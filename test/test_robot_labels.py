@@ -184,3 +184,17 @@ def test_the_cli_reports_ambiguity_and_info_the_robots_own_episodes(tmp_path, ca
     assert info["episodes"] == 10 and info["mean_return"] == pytest.approx(np.mean(log.returns))
     assert info["max_return"] == max(log.returns) and info["terminated"] == log.failures
     assert info["truncated"] == log.truncations
+
+
+def test_stamps_on_another_clock_are_moved_onto_the_recorders():
+    """A robot stamping on its own clock (sim time from zero): the offset is found, labels stay right."""
+    log = synthesize_log(200.0, 10, seed=9)
+    shifted = []
+    for topic, stamp, msg in log.messages:
+        if topic == "/rig/state":
+            ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec - 1_700_000_000 * 10**9 + 5 * 10**9
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10**9)
+        shifted.append((topic, stamp, msg))
+    transitions, summary = build_transitions(shifted, RobotMapping.from_dict(MAPPING))
+    assert summary.clock_offset_ms == pytest.approx((1_700_000_000 - 5) * 1e3, abs=1.0)
+    assert wrong_labels(transitions, log.truth)[0] <= 0.005 * len(transitions) and summary.resets == 10
