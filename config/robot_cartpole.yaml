@@ -18,6 +18,9 @@ command:
     - {data: 1.0}         # action 1: push right
   tolerance: 0.5          # a logged command within 0.5 of an entry is that action; farther is dropped
   safe: {data: 0.0}       # no push
+  # What the robot applied: the push it reports as the cart's effort (N, 10 per unit of command);
+  # the action labels of a log come from it (else from the cmd topic under zero-order hold).
+  applied: {topic: joint_states, type: sensor_msgs/msg/JointState, field: effort.cart, scale: 10.0}
 reward: "1.0"             # CartPole-v0: 1 per step, the terminating one included
 # CartPole-v0's termination: |theta| > 12 degrees or |x| > 2.4 m (the 200-step limit is a
 # truncation, which the episode topic marks)

@@ -185,8 +185,10 @@ def wrong_labels(transitions, truth: dict) -> tuple[int, int]:
 # ---- as ROS 2 nodes ---------------------------------------------------------------------------
 
 
-def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int) -> None:
-    """The driver as a node; at the end writes the ground truth (as :class:`SyntheticLog`) to JSON."""
+def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int, echo: bool = False) -> None:
+    """The driver as a node; at the end writes the ground truth (as :class:`SyntheticLog`) to JSON.
+    ``echo``: it also publishes the force each tick applied on ``/rig/applied``.
+    """
     import rclpy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Bool, Float32, Float64
@@ -198,7 +200,18 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int) -> Non
     score_pub = node.create_publisher(Float32, "/rig/score", 10)
     end_pub = node.create_publisher(Bool, "/rig/finished", 10)
     held = {"force": None}
-    node.create_subscription(Float64, "/rig/force", lambda m: held.__setitem__("force", float(m.data)), 10)
+    applied_pub = node.create_publisher(Float64, "/rig/applied", 10) if echo else None
+    commands = node.create_subscription(Float64, "/rig/force", lambda m: held.__setitem__("force", float(m.data)), 10)
+
+    def take_commands() -> None:
+        """What came in since the callback last ran: a driver reads its input buffer at the tick (an
+        executor runs a due timer before waiting messages)."""
+        while True:
+            with commands.handle:
+                taken = commands.handle.take_message(commands.msg_type, commands.raw)
+            if taken is None:
+                return
+            held["force"] = float(taken[0].data)
     truth: dict = {"truth": [], "returns": [], "failures": 0, "truncations": 0, "ticks": 0}
     status = {"episode": 0, "ret": 0.0, "last": None}
 
@@ -210,6 +223,7 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int) -> Non
         status["last"] = key(robot.state)
 
     def tick() -> None:
+        take_commands()
         if held["force"] is None:  # waiting for the controller: the start state again
             publish()
             return
@@ -228,6 +242,8 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int) -> Non
             status["ret"] = 0.0
             robot.reset()
         publish()
+        if applied_pub is not None:
+            applied_pub.publish(Float64(data=force))
         score_pub.publish(Float32(data=1.0))
         end_pub.publish(Bool(data=bool(failed or limit)))
         if status["episode"] >= episodes:
@@ -277,8 +293,9 @@ if __name__ == "__main__":
     parser.add_argument("--truth", default="truth.json")
     parser.add_argument("--epsilon", type=float, default=0.3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--echo", action="store_true", help="driver: publish the applied force on /rig/applied")
     args = parser.parse_args()
     if args.role == "driver":
-        run_driver(args.rate, args.episodes, args.truth, args.seed)
+        run_driver(args.rate, args.episodes, args.truth, args.seed, args.echo)
     else:
         run_controller(args.epsilon, args.seed)

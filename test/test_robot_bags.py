@@ -151,21 +151,24 @@ def test_robot_bag_becomes_the_expected_transitions(robot_bag):
     assert summary.messages == {"joint_states": 60, "cmd": 59, "episode": 3}
     assert summary.skipped == {"joint_states: position.pole": 1}  # the message lacking the pole: counted, skipped
     assert summary.observations == 59 and summary.unsynchronised == 0
-    # 58 pairs: 2 reset jumps, 1 beyond the tolerance, 1 across the skipped message (a gap: two ticks).
-    assert (summary.reset, summary.no_command, summary.beyond_tolerance, summary.gaps, summary.dropped) == (2, 0, 1, 1, 4)
-    assert summary.commands == 59 and summary.commands_matched == 54 and summary.superseded == 1
+    # 58 pairs: 2 reset jumps, 1 beyond the tolerance; the one across the skipped message is a gap (kept).
+    assert (summary.reset, summary.no_command, summary.beyond_tolerance, summary.gaps, summary.dropped) == (2, 0, 1, 1, 3)
+    assert summary.commands == 59 and summary.commands_matched == 55 and summary.superseded == 1
     assert (summary.windows_without_command, summary.windows_with_several, summary.resets) == (1, 1, 2)
     assert summary.time_base == "header stamps" and summary.period_source == "estimated"
     assert summary.period_s == pytest.approx(0.02, abs=0.001) and summary.clock_offset_ms == 0.0  # one clock
-    assert (summary.transitions, summary.terminated, summary.truncated, summary.episodes) == (54, 1, 1, 3)
-    assert len(transitions) == 54 and transitions.obs_dim == 4
-    assert [b - a for a, b in transitions.episode_bounds()] == [16, 14, 24]
+    assert (summary.transitions, summary.terminated, summary.truncated, summary.episodes) == (55, 1, 1, 3)
+    assert len(transitions) == 55 and transitions.obs_dim == 4
+    assert [b - a for a, b in transitions.episode_bounds()] == [17, 14, 24]
     # Rows, exactly: the first, the pair across the skipped message, the truncated and the terminal ones.
     np.testing.assert_allclose(transitions.obs[0], state(0))
     np.testing.assert_allclose(transitions.next_obs[0], state(1))
     assert transitions.actions[:4].tolist() == [0, 1, 0, 1] and transitions.rewards[0] == 1.0
     starts = [row.tolist() for row in transitions.obs]
-    assert state(NO_POLE - 1) not in starts  # two ticks, two commands: no one-step transition
+    across = starts.index(pytest.approx(state(NO_POLE - 1)))
+    np.testing.assert_allclose(transitions.next_obs[across], state(NO_POLE + 1))
+    assert transitions.actions[across] == (NO_POLE - 1) % 2  # the command held at the later tick
+    assert transitions.rewards[across] == pytest.approx(1.0 - 0.011)
     truncated = int(np.flatnonzero(transitions.truncated)[0])
     np.testing.assert_allclose(transitions.next_obs[truncated], state(19))
     terminal = int(np.flatnonzero(transitions.terminated)[0])
@@ -183,7 +186,7 @@ def test_without_an_episode_topic_done_alone_splits_episodes(robot_bag):
     mapping = dict(MAPPING)
     del mapping["episode"]
     transitions, summary = read_robot_bag(robot_bag, RobotMapping.from_dict(mapping))
-    assert summary.reset == 1 and summary.transitions == 55 and summary.episodes == 2 and summary.truncated == 0
+    assert summary.reset == 1 and summary.transitions == 56 and summary.episodes == 2 and summary.truncated == 0
     assert "episode" not in summary.messages
 
 
@@ -256,7 +259,7 @@ def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_pa
                               "--json"])
     assert args.func(args) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["transitions"] == 54 and printed["dropped"] == 4 and printed["skipped_total"] == 1
+    assert printed["transitions"] == 55 and printed["dropped"] == 3 and printed["skipped_total"] == 1
     assert printed["windows_without_command"] == 1 and printed["resets"] == 2
     contents = read_bag(out, n_actions=2)
     expected, _ = read_robot_bag(robot_bag, RobotMapping.from_dict(MAPPING))
@@ -264,7 +267,7 @@ def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_pa
     meta = contents.metadata
     assert (meta["obs_dim"], meta["n_actions"], meta["task"]["obs_dim"], meta["task"]["n_actions"]) == (4, 2, 4, 2)
     assert meta["mapping"] == MAPPING and meta["mapping_file"] == str(mapping_file)
-    assert meta["source_bag"] == str(robot_bag) and meta["robot_summary"]["transitions"] == 54
+    assert meta["source_bag"] == str(robot_bag) and meta["robot_summary"]["transitions"] == 55
     assert meta["episodes"] == 3 and meta["collection_start_ns"] > T0
     preset_out = tmp_path / "preset"
     args = parser.parse_args(["robot-transitions", str(robot_bag), "--mapping", str(mapping_file), "-o", str(preset_out),

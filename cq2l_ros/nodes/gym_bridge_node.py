@@ -27,6 +27,14 @@ Two interfaces (parameter ``interface``):
   MountainCar ``car`` (position, velocity)          push: nearest of -1, 0, +1
   ========== ===================================== ====================================
 
+  Each state's ``effort`` reports what the tick that produced it applied, on the actuated joint
+  (CartPole ``cart``: the push in N, u x 10; Acrobot ``elbow``: the torque, -1, 0 or +1;
+  MountainCar ``car``: the push, -1, 0 or +1), zero on the others and on a start state, as
+  ``ros2_control`` drivers report the commanded effort: the ground truth of a log's action
+  labels (map it as ``command.applied``). ``command_latency`` and ``command_jitter`` hold each
+  received command back by that latency plus a uniform jitter before the driver may apply it
+  (the newest released command is held), to test a log's labels against a slow link.
+
   The control-loop latency is the node-clock time from the stamp of the state a command
   answers to the command's arrival: the command's own header stamp when it has one (an
   answer stamped with its observation), else the newest state published.
@@ -134,6 +142,18 @@ class SimulatedRobot:
         state = [float(v) for v in self.env.unwrapped.state]
         return self.names, [state[i] for i in self._pos], [state[i] for i in self._vel]
 
+    #: env id -> the actuated joint and the effort per unit of command.
+    ACTUATED = {"CartPole-v0": (0, None), "Acrobot-v1": (1, 1.0), "MountainCar-v0": (0, 1.0)}
+
+    def effort(self, command: float | None) -> list[float]:
+        """Each joint's effort when ``command`` is applied (None: nothing applied, all zero)."""
+        out = [0.0] * len(self.names)
+        if command is not None:
+            joint, unit = self.ACTUATED[self.env_id]
+            u = min(1.0, max(-1.0, command)) if command == command else 0.0
+            out[joint] = u * self._force if unit is None else float(round(u)) * unit
+        return out
+
     def action(self, command: float) -> int:
         """The gym action applying ``command`` (clipped to [-1, 1]; NaN is no push)."""
         u = min(1.0, max(-1.0, command)) if command == command else 0.0
@@ -171,6 +191,10 @@ class GymBridgeNode(Node):
               minimum=0.0, maximum=100_000.0, attribute="rate_hz"),
         Param("command_type", COMMAND_TYPES[0], f"robot interface: type of the cmd topic, one of "
               f"{', '.join(COMMAND_TYPES)}", choices=COMMAND_TYPES, attribute="command_type"),
+        Param("command_latency", 0.0, "robot interface: seconds a received command is held back before the "
+              "robot may apply it", minimum=0.0, maximum=10.0, attribute="command_latency"),
+        Param("command_jitter", 0.0, "robot interface: a further uniform random delay of each command, up to "
+              "this many seconds", minimum=0.0, maximum=10.0, attribute="command_jitter"),
         Param("warn_throttle", 5.0, "seconds between repeated warnings", minimum=0.0, live=True,
               attribute="warn_period"),
     )
@@ -364,6 +388,7 @@ class GymBridgeNode(Node):
         self.episode_stale = 0
         self.commands = self.rejected_commands = 0
         self.command: float | None = None  # the newest command; None until one comes
+        self.delayed: list[tuple[float, float]] = []  # (monotonic release time, command) on their way
         self.command_seq = self.applied_seq = 0  # commands received / the one the last tick applied
         self.state_stamp_ns: int | None = None  # stamp of the newest state published
         self.resetting: str | None = None  # after a terminal state: "reset", then "start"
@@ -376,8 +401,9 @@ class GymBridgeNode(Node):
         self.get_logger().info(f"robot: {self.episodes} episodes of {self.env_id} at {self.rate:g} Hz; "
                                f"{JOINT_STATES_TOPIC} out, {self.command_type} on {COMMAND_TOPIC} in")
 
-    def _publish_joints(self) -> None:
+    def _publish_joints(self, applied: float | None = None) -> None:
         _, self.joint_msg.position, self.joint_msg.velocity = self.robot.joints()
+        self.joint_msg.effort = self.robot.effort(applied)
         self.state_stamp_ns = now_ns(self)
         set_stamp(self.joint_msg, self.state_stamp_ns)
         self.joint_pub.publish(self.joint_msg)
@@ -396,13 +422,27 @@ class GymBridgeNode(Node):
         answered = answered if answered is not None else self.state_stamp_ns
         if answered is not None:
             self.latencies.append((now_ns(self) - answered) * 1e-9)
-        self.command, self.command_seq = value, self.command_seq + 1
         self.commands += 1
+        if self.command_latency or self.command_jitter:  # a slow link: it reaches the robot later
+            delay = self.command_latency + float(self.rng.uniform(0.0, self.command_jitter))
+            self.delayed.append((time.monotonic() + delay, value))
+            return
+        self.command, self.command_seq = value, self.command_seq + 1
+
+    def _release_commands(self) -> None:
+        """Commands whose delay has passed reach the robot; the one released last is held."""
+        now = time.monotonic()
+        released = [c for c in self.delayed if c[0] <= now]
+        if released:
+            self.delayed = [c for c in self.delayed if c[0] > now]
+            self.command, self.command_seq = max(released)[1], self.command_seq + len(released)
 
     def on_tick(self) -> None:
         """One control period: apply the newest command, step, publish the state."""
         if self.state == "finished":
             return
+        if self.delayed:
+            self._release_commands()
         if self.command is None:
             if time.monotonic() - self.started > self.startup_timeout:
                 self.get_logger().error(f"no command on '{COMMAND_TOPIC}' in {self.startup_timeout:.0f}s")
@@ -432,7 +472,7 @@ class GymBridgeNode(Node):
         _, reward, terminated, truncated, _ = self.env.step(self.robot.action(self.command))
         self.steps += 1
         self.episode_return += float(reward)
-        self._publish_joints()
+        self._publish_joints(self.command)
         if terminated or truncated:
             self.stale_per_episode.append(self.episode_stale)
             self.episode_stale = 0

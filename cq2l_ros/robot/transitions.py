@@ -14,10 +14,11 @@ the recorder's receive time):
    tick); else its receive time. Stamps on another clock than the recorder's (sim time, an
    unsynchronised computer: some receive time is before its stamp, or all are more than 50 ms
    after) are moved onto it by the smallest receive-minus-stamp difference of the log
-   (delivery is never negative, so the minimum is the offset plus the fastest delivery). The control period is
-   the mapping's ``observation.period``, else the median spacing of tick times. A pair whose
-   ticks are more than 1.5 periods apart (a lost observation, the robot stepped twice) is a
-   ``gap`` and dropped.
+   (delivery is never negative, so the minimum is the offset plus the fastest delivery). The
+   control period is the mapping's ``observation.period``, else the median spacing of tick
+   times. A pair whose ticks are more than 1.5 periods apart is counted as a ``gap``: a late
+   tick (a loaded robot computer; still one step) or a lost observation (two steps under the
+   later command); it is kept, the log cannot tell which.
 3. **Which action goes with pair t** (``s_t -> s_{t+1}``). A robot driver under zero-order hold
    runs, at each tick: take the newest command received so far (hold it if none came), apply
    it while integrating its physics over one period, publish the resulting state stamped with
@@ -41,11 +42,13 @@ the recorder's receive time):
    the label's tick, either side: recorder and driver may disagree on which side it was),
    ``gaps``, ``resets``; with both sources, ``label_disagreements`` counts the pairs where the
    command topic would have given another label than the applied one.
-4. **Step reports** (a reward topic, an episode topic, an applied-command echo) carry no tick
-   stamp; a robot publishes them with the state of the same tick. A report received at ``r``
-   belongs to the pair whose next observation is the first received at or after ``r`` minus half
-   a period; when the robot never publishes that tick's state (the last step of an episode
-   with ``final_state: omitted``), that pair is the reset jump the report arrived in.
+4. **Step reports** carry no tick stamp. A per-step report (a reward, an ``end`` flag, an
+   applied-command echo) is published with the state of its tick: it belongs to the pair whose
+   next observation was received nearest to it. With ``final_state: omitted`` the robot
+   publishes the next episode's first state with the last step's reports, so that pair is the
+   reset jump. A boundary message (``counter``, ``reset``), published with the new episode's
+   first state or at a reset tick of its own between the two episodes' states, belongs to the
+   pair whose next observation is the first received at or after it minus half a period.
 5. **Episodes.** A reset jump (a pair from one episode's last observation to the next
    episode's first) is flagged (``resets``) and is never a transition:
 
@@ -116,7 +119,7 @@ class RobotSummary:
     commands_near_tick: int = 0  # labels whose command came within NEAR_TICK_NS of the tick, either side
     applied_missing: int = 0  # pairs without an applied report (labelled from the command topic)
     label_disagreements: int = 0  # pairs where the command topic gives another label than the applied one
-    gaps: int = 0  # pairs dropped: ticks more than 1.5 periods apart
+    gaps: int = 0  # pairs whose ticks are more than 1.5 periods apart (kept)
     reset: int = 0  # pairs dropped: reset jumps (every one flagged)
     resets: int = 0  # reset jumps seen (episode boundaries inside the log)
     no_reward: int = 0  # pairs dropped: no reward report
@@ -135,7 +138,7 @@ class RobotSummary:
     @property
     def dropped(self) -> int:
         """Observation pairs that became no transition."""
-        return self.beyond_tolerance + self.no_command + self.reset + self.gaps + self.no_reward
+        return self.beyond_tolerance + self.no_command + self.reset + self.no_reward
 
     @property
     def skipped_total(self) -> int:
@@ -152,7 +155,7 @@ class RobotSummary:
         return (f"{self.transitions} transitions in {self.episodes} episodes ({self.terminated} terminal, "
                 f"{self.truncated} truncated) from {self.observations} synchronised observations; "
                 f"{self.commands_matched} labelled, {self.dropped} pairs dropped ({self.no_command} without "
-                f"command, {self.beyond_tolerance} beyond tolerance, {self.reset} reset jumps, {self.gaps} gaps"
+                f"command, {self.beyond_tolerance} beyond tolerance, {self.reset} reset jumps"
                 + (f", {self.no_reward} without reward" if self.no_reward else "")
                 + f"), {self.skipped_total} messages skipped")
 
@@ -310,11 +313,18 @@ def _ticks(summary: RobotSummary, mapping: RobotMapping, recv: np.ndarray, stamp
     return ticks, period
 
 
-def _attribute(report_times: list[int], recv: np.ndarray, half_period_ns: int) -> np.ndarray:
-    """The pair each step report belongs to: the one whose next observation is the first received at
-    or after the report's time minus half a period (-1 or ``len(recv) - 1``: outside the log).
+def _attribute(report_times: list[int], recv: np.ndarray, half_period_ns: int | None = None) -> np.ndarray:
+    """The pair each report belongs to (-1 or ``len(recv) - 1``: outside the log): the one whose next
+    observation was received nearest to it, or with ``half_period_ns`` the first received at or
+    after the report's time minus that.
     """
-    return np.searchsorted(recv, np.asarray(report_times, dtype=np.int64) - half_period_ns, side="left") - 1
+    times = np.asarray(report_times, dtype=np.int64)
+    if half_period_ns is not None:
+        return np.searchsorted(recv, times - half_period_ns, side="left") - 1
+    after = np.clip(np.searchsorted(recv, times, side="left"), 1, len(recv) - 1)
+    before = after - 1
+    nearer = np.where(np.abs(recv[before] - times) < np.abs(recv[after] - times), before, after)
+    return nearer - 1
 
 
 def _command_label(mapping: RobotMapping, summary: RobotSummary, t: int, held: np.ndarray, ctimes: np.ndarray,
@@ -354,7 +364,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
     omitted = mapping.episode is not None and mapping.episode.final_state == "omitted"
     episode = mapping.episode
     if episode is not None and log.episode_times:
-        where = _attribute(log.episode_times, recv, period_ns // 2)
+        where = _attribute(log.episode_times, recv, None if episode.kind == "end" else period_ns // 2)
         last: float | None = None
         for pair, value in zip(where, log.episode_values):
             marks = False
@@ -391,7 +401,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
     # Rewards.
     reward_of = np.full(n, np.nan)
     if mapping.reward_topic is not None:
-        where = _attribute(log.reward_times, recv, period_ns // 2)
+        where = _attribute(log.reward_times, recv)
         reports = Counter(int(w) for w in where if 0 <= w < n)
         summary.several_rewards = sum(1 for c in reports.values() if c > 1)
         for pair, value in zip(where, log.reward_values):
@@ -418,7 +428,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
     if applied is not None:
         summary.labels_from = "applied"
         if log.echo_times:
-            where = _attribute(log.echo_times, recv, period_ns // 2)
+            where = _attribute(log.echo_times, recv)
             for pair, action in zip(where, log.echo_actions):
                 if 0 <= pair < n:
                     applied_of[pair] = action
@@ -470,10 +480,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
                 summary.reset += 1
                 lose_end(t)
                 continue
-        elif gap[t]:
-            summary.gaps += 1
-            lose_end(t)
-            continue
+        summary.gaps += int(gap[t])
         label = _command_label(mapping, summary, t, held, ctimes, cactions, deadline, in_window, margin)
         action = label
         if applied is not None:
