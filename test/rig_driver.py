@@ -260,8 +260,10 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int, echo: 
         rclpy.try_shutdown()
 
 
-def run_controller(epsilon: float, seed: int) -> None:
-    """The epsilon-random PD controller as a node: one force answer per state."""
+def run_controller(epsilon: float, seed: int, subscribers: int = 1) -> None:
+    """The epsilon-random PD controller as a node: one force answer per state, once ``subscribers``
+    listen to its force.
+    """
     import rclpy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
@@ -272,6 +274,8 @@ def run_controller(epsilon: float, seed: int) -> None:
     pub = node.create_publisher(Float64, "/rig/force", 10)
 
     def answer(msg: JointState) -> None:
+        if pub.get_subscription_count() < subscribers:  # until the driver and a recorder both listen
+            return
         state = np.array([msg.position[0], msg.velocity[0], msg.position[1], msg.velocity[1]])
         pub.publish(Float64(data=pd_force(state, rng, epsilon)))
 
@@ -294,8 +298,9 @@ if __name__ == "__main__":
     parser.add_argument("--epsilon", type=float, default=0.3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--echo", action="store_true", help="driver: publish the applied force on /rig/applied")
+    parser.add_argument("--subscribers", type=int, default=1, help="controller: answer once this many listen")
     args = parser.parse_args()
     if args.role == "driver":
         run_driver(args.rate, args.episodes, args.truth, args.seed, args.echo)
     else:
-        run_controller(args.epsilon, args.seed)
+        run_controller(args.epsilon, args.seed, args.subscribers)

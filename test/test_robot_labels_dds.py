@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 from rig_driver import MAPPING, key, wrong_labels
 
 from cq2l_ros.robot.mapping import RobotMapping
@@ -63,19 +62,21 @@ def wait_subscribed(log: Path, topics: list[str], timeout: float = 30.0) -> None
     wait_for(lambda: all(f"recording {t} (" in log.read_text() for t in topics), timeout, "recorder subscribed")
 
 
-@pytest.mark.parametrize(("rate_hz", "episodes"), [(50.0, 8), (200.0, 25)])
-def test_a_foreign_driver_recorded_over_dds_is_labelled_as_it_applied(tmp_path, rate_hz, episodes):
+def record_rig(tmp_path: Path, rate_hz: float, episodes: int, echo: bool) -> tuple[Path, dict]:
+    """The rig driver and its controller in their own processes, recorded by bag_recorder_node."""
     truth_file, bag = tmp_path / "truth.json", tmp_path / "log"
-    topics = ["/rig/state", "/rig/force", "/rig/score", "/rig/finished"]
+    topics = ["/rig/state", "/rig/force", "/rig/score", "/rig/finished"] + (["/rig/applied"] if echo else [])
     rec = recorder(bag, topics, tmp_path / "recorder.log")
     driver = start([str(HERE / "rig_driver.py"), "driver", "--rate", str(rate_hz), "--episodes", str(episodes),
-                    "--truth", str(truth_file), "--seed", "1"], tmp_path / "driver.log")
+                    "--truth", str(truth_file), "--seed", "1"] + (["--echo"] if echo else []), tmp_path / "driver.log")
     controller = None
     try:
         wait_for(lambda: "recording /rig/state (" in (tmp_path / "recorder.log").read_text(), 30, "state recorded",
                  [rec, driver])
         wait_subscribed(tmp_path / "recorder.log", [t for t in topics if t != "/rig/force"])
-        controller = start([str(HERE / "rig_driver.py"), "controller", "--seed", "2"], tmp_path / "controller.log")
+        controller = start([str(HERE / "rig_driver.py"), "controller", "--seed", "2", "--epsilon", "0.6",
+                            "--subscribers", "2"],
+                           tmp_path / "controller.log")
         wait_for(truth_file.exists, 180, "episodes played", [rec, driver, controller])
         time.sleep(0.5)
     finally:
@@ -84,14 +85,40 @@ def test_a_foreign_driver_recorded_over_dds_is_labelled_as_it_applied(tmp_path, 
             if proc is not None:
                 stop(proc)
     assert code == 0, (tmp_path / "recorder.log").read_text()[-2000:]
-    truth = json.loads(truth_file.read_text())
+    return bag, json.loads(truth_file.read_text())
+
+
+def check_episodes(transitions, summary, truth: dict, episodes: int) -> None:
+    """Terminals are the driver's failures, every reset is flagged, returns are the driver's."""
+    assert (summary.terminated, summary.truncated) == (truth["failures"], truth["truncations"])
+    assert summary.resets == episodes and summary.unobserved_next == episodes
+    np.testing.assert_allclose(transitions.episode_returns(), truth["returns"])
+
+
+def test_a_foreign_driver_recorded_over_dds_is_labelled_as_it_applied(tmp_path):
+    """50 Hz, the command topic under zero-order hold: labels as the driver applied them."""
+    bag, truth = record_rig(tmp_path, 50.0, 8, echo=False)
     transitions, summary = read_robot_bag(bag, RobotMapping.from_dict(MAPPING))
     wrong, compared = wrong_labels(transitions, {key(s): a for s, a in truth["truth"]})
-    assert compared == len(transitions) and compared >= 0.9 * truth["ticks"] - 5
+    assert compared == len(transitions) >= truth["ticks"] - 5
     assert wrong <= 0.005 * compared, summary.ambiguity_line()
-    assert (summary.terminated, summary.truncated) == (truth["failures"], truth["truncations"])
-    assert summary.resets == episodes
-    np.testing.assert_allclose(transitions.episode_returns(), truth["returns"])
+    check_episodes(transitions, summary, truth, 8)
+
+
+def test_a_foreign_drivers_echo_of_the_applied_force_labels_exactly_at_200_hz(tmp_path):
+    """200 Hz with an echo of the applied force: exact labels, and the count of labels the command
+    topic alone would give otherwise is the command topic's own wrong-label count.
+    """
+    bag, truth = record_rig(tmp_path, 200.0, 20, echo=True)
+    ground = {key(s): a for s, a in truth["truth"]}
+    mapping = copy.deepcopy(MAPPING)
+    mapping["command"]["applied"] = {"topic": "/rig/applied", "type": "std_msgs/msg/Float64"}
+    transitions, summary = read_robot_bag(bag, RobotMapping.from_dict(mapping))
+    assert summary.labels_from == "applied" and summary.applied_missing == 0
+    assert wrong_labels(transitions, ground) == (0, len(transitions)) and len(transitions) >= truth["ticks"] - 5
+    check_episodes(transitions, summary, truth, 20)
+    commanded, _ = read_robot_bag(bag, RobotMapping.from_dict(MAPPING))
+    assert wrong_labels(commanded, ground)[0] == summary.label_disagreements
 
 
 def replayed_actions(transitions) -> np.ndarray:

@@ -117,7 +117,7 @@ class RobotSummary:
     windows_without_command: int = 0  # pairs whose label is a command held from an earlier window
     windows_with_several: int = 0  # pairs with two or more commands between their ticks
     commands_near_tick: int = 0  # labels whose command came within NEAR_TICK_NS of the tick, either side
-    applied_missing: int = 0  # pairs without an applied report (labelled from the command topic)
+    applied_missing: int = 0  # pairs without an applied report, labelled from the command topic instead
     label_disagreements: int = 0  # pairs where the command topic gives another label than the applied one
     gaps: int = 0  # pairs whose ticks are more than 1.5 periods apart (kept)
     reset: int = 0  # pairs dropped: reset jumps (every one flagged)
@@ -321,10 +321,49 @@ def _attribute(report_times: list[int], recv: np.ndarray, half_period_ns: int | 
     times = np.asarray(report_times, dtype=np.int64)
     if half_period_ns is not None:
         return np.searchsorted(recv, times - half_period_ns, side="left") - 1
+    return _align(times, recv) - 1
+
+
+#: How many observations either side of the nearest one a per-step report may be moved to.
+ALIGN_BAND = 6
+
+
+def _align(times: np.ndarray, recv: np.ndarray) -> np.ndarray:
+    """The observation each per-step report goes with: one report per observation at most, in the
+    order of both (a topic's messages keep their order), as near in receive time as that allows.
+
+    A loaded robot computer may publish a tick's report well after its state, nearer to the next
+    state than to its own; taking the nearest alone would then give that next state two reports
+    and its own none. A dynamic programme over the ``ALIGN_BAND`` observations either side of the
+    nearest finds the order-keeping assignment of least total time difference.
+    """
+    out = np.full(len(times), -1, dtype=np.int64)
+    if not len(times) or len(recv) < 2:
+        return out
     after = np.clip(np.searchsorted(recv, times, side="left"), 1, len(recv) - 1)
-    before = after - 1
-    nearer = np.where(np.abs(recv[before] - times) < np.abs(recv[after] - times), before, after)
-    return nearer - 1
+    nearest = np.where(np.abs(recv[after - 1] - times) <= np.abs(recv[after] - times), after - 1, after)
+    inside = np.arange(len(times))
+    out[:] = nearest
+    if not len(inside):
+        return out
+    offsets = np.arange(-ALIGN_BAND, ALIGN_BAND + 1)
+    cand = np.clip(nearest[inside][:, None] + offsets[None, :], 0, len(recv) - 1)  # (M, B)
+    cost = np.abs(recv[cand] - times[inside][:, None]).astype(np.float64)
+    total = cost[0].copy()
+    back = np.zeros(cand.shape, dtype=np.int64)
+    for i in range(1, len(inside)):
+        # best predecessor ending strictly before each candidate
+        allowed = cand[i - 1][None, :] < cand[i][:, None]  # (B, B)
+        options = np.where(allowed, total[None, :], np.inf)
+        back[i] = np.argmin(options, axis=1)
+        total = options[np.arange(len(offsets)), back[i]] + cost[i]
+        if not np.isfinite(total).any():  # no order-keeping way (duplicates at an edge): restart here
+            total = cost[i].copy()
+    k = int(np.argmin(total))
+    for i in range(len(inside) - 1, -1, -1):
+        out[inside[i]] = cand[i, k]
+        k = int(back[i, k]) if i else k
+    return out
 
 
 def _command_label(mapping: RobotMapping, summary: RobotSummary, t: int, held: np.ndarray, ctimes: np.ndarray,
@@ -439,27 +478,17 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
     spacing = np.diff(ticks)
     gap = (spacing > 1.5 * period_ns) & ~jump & ~final_omitted
     margin = min(NEAR_TICK_NS, period_ns // 10)
-    # Episode lengths, for time limits: steps and duration since the episode's first observation.
-    steps_in = np.zeros(n, dtype=np.int64)
-    first_tick = np.zeros(n, dtype=np.int64)
-    count, start = 0, ticks[0]
-    for t in range(n):
-        if jump[t] and not final_omitted[t]:
-            count, start = 0, ticks[t + 1]
-            steps_in[t], first_tick[t] = 0, start
-            continue
-        count += 1 if final_omitted[t] else max(1, int(round(spacing[t] / period_ns)))
-        steps_in[t], first_tick[t] = count, start
-        if final_omitted[t]:
-            count, start = 0, ticks[t + 1]
+    # Episode lengths, for time limits: the steps the robot took under a command since the
+    # episode began (ticks without any command, a robot waiting for its first, are no steps).
+    length = {"steps": 0, "start": None}
 
     def truncates(t: int) -> bool:
         if episode is None:
             return False
-        if episode.max_steps is not None and steps_in[t] >= episode.max_steps:
+        if episode.max_steps is not None and length["steps"] >= episode.max_steps:
             return True
-        end_tick = deadline[t]
-        return episode.time_limit is not None and (end_tick - first_tick[t]) >= episode.time_limit * 1e9 - period_ns / 2
+        start = length["start"] if length["start"] is not None else ticks[t]
+        return episode.time_limit is not None and deadline[t] - start >= episode.time_limit * 1e9 - period_ns / 2
 
     keep: list[int] = []
     actions: list[int] = []
@@ -479,16 +508,24 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
             if not final_omitted[t]:
                 summary.reset += 1
                 lose_end(t)
+                length.update(steps=0, start=None)
                 continue
         summary.gaps += int(gap[t])
         label = _command_label(mapping, summary, t, held, ctimes, cactions, deadline, in_window, margin)
         action = label
         if applied is not None:
             if applied_of[t] == -2:
-                summary.applied_missing += 1
+                summary.applied_missing += int(label is not None)
             else:
                 action = int(applied_of[t])
                 summary.label_disagreements += int(label is not None and action != label)
+        if action is not None:  # the robot stepped under a command
+            length["steps"] += 1
+            if length["start"] is None:
+                length["start"] = int(ticks[t])
+        cut = bool(ends[t]) and truncates(t)
+        if final_omitted[t]:
+            length.update(steps=0, start=None)
         if action is None or action < 0 or not np.isfinite(reward_of[t]):
             if action is None:
                 summary.no_command += 1
@@ -502,7 +539,6 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
         if final_omitted[t]:
             next_obs[t] = obs[t]  # never published: the last observation stands in (see the docstring)
             summary.unobserved_next += 1
-        cut = bool(ends[t]) and truncates(t)
         keep.append(t)
         actions.append(action)
         truncated.append(cut)
