@@ -33,7 +33,8 @@ Two interfaces (parameter ``interface``):
   ``ros2_control`` drivers report the commanded effort: the ground truth of a log's action
   labels (map it as ``command.applied``). ``command_latency`` and ``command_jitter`` hold each
   received command back by that latency plus a uniform jitter before the driver may apply it
-  (the newest released command is held), to test a log's labels against a slow link.
+  (the newest released command is held), to test a log's labels against a slow link. Each tick
+  first takes the commands that reached the node since its callback last ran.
 
   The control-loop latency is the node-clock time from the stamp of the state a command
   answers to the command's arrival: the command's own header stamp when it has one (an
@@ -376,7 +377,8 @@ class GymBridgeNode(Node):
         self.episode_pub = self.create_publisher(UInt32, EPISODE_TOPIC, EPISODE_QOS)
         self.return_pub = self.create_publisher(Float32, "episode_return", IO_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command, COMMAND_QOS)
+        self.command_sub = self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command,
+                                                    COMMAND_QOS)
         self.joint_msg = JointState(name=list(self.robot.names))
         self.returns, self.latencies = [], []
         self.steps = self.episode = self.ticks = 0
@@ -429,6 +431,19 @@ class GymBridgeNode(Node):
             return
         self.command, self.command_seq = value, self.command_seq + 1
 
+    def _take_commands(self) -> None:
+        """Commands that reached the node but whose callback has not run yet: a driver reads its
+        input at the tick (an executor runs a due timer before waiting messages), so the tick holds
+        the newest command received before it, as a log's receive times say.
+        """
+        sub = self.command_sub
+        while True:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return
+            self.on_command(taken[0])
+
     def _release_commands(self) -> None:
         """Commands whose delay has passed reach the robot; the one released last is held."""
         now = time.monotonic()
@@ -441,6 +456,7 @@ class GymBridgeNode(Node):
         """One control period: apply the newest command, step, publish the state."""
         if self.state == "finished":
             return
+        self._take_commands()
         if self.delayed:
             self._release_commands()
         if self.command is None:
