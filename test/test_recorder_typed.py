@@ -187,3 +187,31 @@ def test_transitions_recording_writes_the_task_of_a_task_file(graph, tmp_path):
     contents = read_bag(tmp_path / "bag")
     assert TaskSpec.from_dict(contents.metadata["task"]) == TaskSpec.from_yaml(task_file)
     assert contents.metadata["obs_dim"] == 7 and contents.metadata["n_actions"] == 5 and len(contents.transitions) == 3
+
+
+def test_a_busy_recorder_stamps_messages_when_they_reached_it_in_order(graph, tmp_path):
+    """Callbacks that run late (the recorder busy) still log when each message came, in stamp order."""
+    import time
+
+    from std_msgs.msg import Float64, UInt32
+
+    from cq2l_ros.robot.bags import read_messages
+
+    robot = graph.node("robot_late")
+    cmd = robot.create_publisher(Float64, "cmd", 10)
+    count = robot.create_publisher(UInt32, "tick", 10)
+    node = recorder(graph, output=str(tmp_path / "bag"), topics=["cmd:std_msgs/msg/Float64", "tick:std_msgs/msg/UInt32"])
+    assert graph.spin_until(lambda: len(node.subscribed) == 2 and cmd.get_subscription_count() == 1
+                            and count.get_subscription_count() == 1)
+    sent = []
+    for i in range(6):  # not spun meanwhile: every callback runs after the last publication
+        (cmd if i % 2 else count).publish(Float64(data=float(i)) if i % 2 else UInt32(data=i))
+        sent.append(time.time_ns())
+        time.sleep(0.03)
+    time.sleep(0.2)
+    assert graph.spin_until(lambda: sum(node.counts.values()) == 6, 5)
+    node.on_shutdown()
+    messages = list(read_messages(tmp_path / "bag"))
+    assert [int(m.msg.data) for m in messages] == list(range(6))  # the order they came in, across topics
+    for message, at in zip(messages, sent):
+        assert abs(message.stamp_ns - at) < 15_000_000  # when it came, not when the callback ran (0.2 s on)
