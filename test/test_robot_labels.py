@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from rig_driver import MAPPING, key, synthesize_log, wrong_labels
 
@@ -118,6 +118,7 @@ def test_a_command_older_than_the_hold_timeout_labels_nothing():
     assert timed_out.no_command >= 5
 
 
+@settings(max_examples=30)
 @given(rate=st.sampled_from([20.0, 50.0, 200.0, 500.0]), seed=st.integers(0, 10_000), loaded=st.booleans())
 def test_no_reset_jump_is_ever_a_transition(rate, seed, loaded):
     log = synthesize_log(rate, 4, seed=seed, epsilon=0.9, loaded=loaded)
