@@ -199,3 +199,31 @@ def test_stamps_on_another_clock_are_moved_onto_the_recorders():
     transitions, summary = build_transitions(shifted, RobotMapping.from_dict(MAPPING))
     assert summary.clock_offset_ms == pytest.approx((1_700_000_000 - 5) * 1e3, abs=1.0)
     assert wrong_labels(transitions, log.truth)[0] <= 0.005 * len(transitions) and summary.resets == 10
+
+
+def test_a_counter_received_before_a_late_terminal_state_still_marks_the_jump():
+    """The package's robot style (final state published, the counter a tick later, then the first
+    state): the terminal state reaches the recorder after the counter; the jump is still the pair
+    after the terminal state, and the terminal step stays a transition.
+    """
+    ms = 1_000_000
+    mapping = {"observation": MAPPING["observation"], "command": MAPPING["command"], "reward": "1.0",
+               "done": "abs(nx0) > 100", "episode": {"topic": "/rig/episode", "type": "std_msgs/msg/UInt32"}}
+    messages, t = [], 10**18
+    for episode in range(3):
+        if episode:
+            t += 20 * ms  # the reset tick
+            messages.append(("/rig/episode", t + ms, new_message("std_msgs/msg/UInt32", {"data": episode})))
+        for k in range(10):
+            t += 20 * ms
+            x = 1000.0 if k == 9 else episode * 10.0 + k  # the last state of each episode is terminal
+            msg = new_message("sensor_msgs/msg/JointState", {
+                "header.stamp.sec": t // 10**9, "header.stamp.nanosec": t % 10**9, "name": ["trolley", "swing"],
+                "position": [x, 0.0], "velocity": [0.0, 0.0]})
+            late = 25 * ms if k == 9 else ms  # received after the counter of the reset tick
+            messages.append(("/rig/state", t + late, msg))
+            messages.append(("/rig/force", t + 3 * ms, new_message("std_msgs/msg/Float64", {"data": 10.0})))
+    transitions, summary = build_transitions(sorted(messages, key=lambda m: m[1]), RobotMapping.from_dict(mapping))
+    assert summary.resets == 2 and summary.terminated == 3 and summary.truncated == 0
+    assert [b - a for a, b in transitions.episode_bounds()] == [9, 9, 9]
+    assert np.all(transitions.obs[:, 0] < 100) and np.all(transitions.next_obs[transitions.terminated, 0] == 1000.0)

@@ -48,7 +48,9 @@ the recorder's receive time):
    publishes the next episode's first state with the last step's reports, so that pair is the
    reset jump. A boundary message (``counter``, ``reset``), published with the new episode's
    first state or at a reset tick of its own between the two episodes' states, belongs to the
-   pair whose next observation is the first received at or after it minus half a period.
+   pair whose next observation is the first received after it, or at most 1 ms before it (the
+   same tick's state, taken first); one that lands on a step ``done`` calls terminal (the robot
+   ticked late) marks the pair after it.
 5. **Episodes.** A reset jump (a pair from one episode's last observation to the next
    episode's first) is flagged (``resets``) and is never a transition:
 
@@ -92,6 +94,9 @@ from cq2l_ros.robot.sync import ApproximateTimeSynchronizer
 #: A receive time at most this much after every header stamp: the robot stamps on the recorder's
 #: clock (one machine's, or synchronised ones) and the difference is delivery, not a clock offset.
 SAME_CLOCK_NS = 50_000_000
+#: A boundary message (``counter``, ``reset``) received this much after the new episode's first
+#: state still marks it (published with it, just after it).
+BOUNDARY_MARGIN_NS = 1_000_000
 #: A command this close to a tick (either side) may have reached the driver on the other side.
 NEAR_TICK_NS = 250_000
 
@@ -403,7 +408,7 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
     omitted = mapping.episode is not None and mapping.episode.final_state == "omitted"
     episode = mapping.episode
     if episode is not None and log.episode_times:
-        where = _attribute(log.episode_times, recv, None if episode.kind == "end" else period_ns // 2)
+        where = _attribute(log.episode_times, recv, None if episode.kind == "end" else BOUNDARY_MARGIN_NS)
         last: float | None = None
         for pair, value in zip(where, log.episode_values):
             marks = False
@@ -433,6 +438,9 @@ def _pair(mapping: RobotMapping, summary: RobotSummary, log: _Log) -> tuple[Tran
             done = mapping.done.evaluate_bool(env, n)
         except ExpressionError as err:
             raise MappingError(f"done: {err}") from None
+        # A boundary message taken for the step into a state ``done`` calls terminal came just
+        # after it (a late tick of the robot): the jump is the pair after that state.
+        jump &= ~(done & ~ends)
         done &= ~jump  # a jump's next state belongs to another episode
         ends |= done
         terminal_end |= done
