@@ -21,6 +21,22 @@ Example (the simulated CartPole robot of the gym bridge's robot mode)::
     done: "abs(nx2) > 0.2095 or abs(nx0) > 2.4"
     episode: {topic: episode, type: std_msgs/msg/UInt32}
 
+A driver that reports reward and episode ends itself, applies a force in newtons under
+zero-order hold, echoes what it applied, and resets without publishing the state it failed in::
+
+    observation:
+      inputs:
+        - {topic: /rig/state, type: sensor_msgs/msg/JointState,
+           fields: [position.trolley, velocity.trolley, position.swing, velocity.swing]}
+      period: 0.005                         # 200 Hz (else estimated from the log)
+    command:
+      topic: /rig/force
+      type: std_msgs/msg/Float64
+      actions: [{data: -10.0}, {data: 10.0}]
+      applied: {topic: /rig/applied, type: std_msgs/msg/Float64}   # or field effort.<joint> of the state
+    reward: {topic: /rig/score, type: std_msgs/msg/Float32}
+    episode: {topic: /rig/finished, type: std_msgs/msg/Bool, final_state: omitted, max_steps: 200}
+
 Keys
 ----
 ``observation.inputs`` (required, >= 1): each has ``topic``, ``type`` (``pkg/msg/Name`` or
