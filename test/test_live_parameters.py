@@ -110,7 +110,9 @@ def test_policy_robot_mode_sends_the_safe_command_for_each_observation_across_wa
             robot.send(graph)  # asserts that its command arrives
             sent += 1
             assert robot.commands[-1].data == 0.0  # the mapping's safe command
-    assert len(robot.commands) == sent and node.safe["no_model"] == sent
+    # Each observation gets one safe command, and each silence after it one more from the watchdog.
+    assert node.safe["no_model"] == sent
+    assert len(robot.commands) == sent + node.safe["silent"]
     assert node.callback_errors == 0
     assert graph.spin_until(lambda: log.count("safe command (no_model)") >= 2, 5)
 

@@ -29,6 +29,15 @@ Two interfaces (parameter ``interface``):
   MountainCar ``car`` (position, velocity)          push: nearest of -1, 0, +1
   ========== ===================================== ====================================
 
+  Each state's ``effort`` reports what the tick that produced it applied, on the actuated joint
+  (CartPole ``cart``: the push in N, u x 10; Acrobot ``elbow``: the torque, -1, 0 or +1;
+  MountainCar ``car``: the push, -1, 0 or +1), zero on the others and on a start state, as
+  ``ros2_control`` drivers report the commanded effort: the ground truth of a log's action
+  labels (map it as ``command.applied``). ``command_latency`` and ``command_jitter`` hold each
+  received command back by that latency plus a uniform jitter before the driver may apply it
+  (the newest released command is held), to test a log's labels against a slow link. Each tick
+  first takes the commands that reached the node since its callback last ran.
+
   The control-loop latency is the node-clock time from the stamp of the state a command
   answers to the command's arrival: the command's own header stamp when it has one (an
   answer stamped with its observation), else the newest state published.
@@ -142,6 +151,18 @@ class SimulatedRobot:
         state = [float(v) for v in self.env.unwrapped.state]
         return self.names, [state[i] for i in self._pos], [state[i] for i in self._vel]
 
+    #: env id -> the actuated joint and the effort per unit of command.
+    ACTUATED = {"CartPole-v0": (0, None), "Acrobot-v1": (1, 1.0), "MountainCar-v0": (0, 1.0)}
+
+    def effort(self, command: float | None) -> list[float]:
+        """Each joint's effort when ``command`` is applied (None: nothing applied, all zero)."""
+        out = [0.0] * len(self.names)
+        if command is not None:
+            joint, unit = self.ACTUATED[self.env_id]
+            u = min(1.0, max(-1.0, command)) if command == command else 0.0
+            out[joint] = u * self._force if unit is None else float(round(u)) * unit
+        return out
+
     def action(self, command: float) -> int:
         """The gym action applying ``command`` (clipped to [-1, 1]; NaN is no push)."""
         u = min(1.0, max(-1.0, command)) if command == command else 0.0
@@ -184,6 +205,10 @@ class GymBridgeNode(Node):
         Param("command_timeout", 0.5, "robot interface: seconds without a command after which the robot applies "
               "the safe command (0, no push) until the next one comes (0 = hold the last command forever)",
               minimum=0.0, maximum=3600.0, attribute="command_timeout"),
+        Param("command_latency", 0.0, "robot interface: seconds a received command is held back before the "
+              "robot may apply it", minimum=0.0, maximum=10.0, attribute="command_latency"),
+        Param("command_jitter", 0.0, "robot interface: a further uniform random delay of each command, up to "
+              "this many seconds", minimum=0.0, maximum=10.0, attribute="command_jitter"),
         WARN_THROTTLE,
     )
 
@@ -364,7 +389,8 @@ class GymBridgeNode(Node):
         self.episode_pub = self.create_publisher(UInt32, EPISODE_TOPIC, EPISODE_QOS)
         self.return_pub = self.create_publisher(Float32, "episode_return", IO_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command, COMMAND_QOS)
+        self.command_sub = self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command,
+                                                    COMMAND_QOS)
         self.joint_msg = JointState(name=list(self.robot.names))
         self.returns, self.latencies = [], []
         self.steps = self.episode = self.ticks = 0
@@ -378,6 +404,7 @@ class GymBridgeNode(Node):
         self.command: float | None = None  # the newest command; None until one comes
         self.command_at = 0.0  # monotonic time the newest command came
         self.timeout_ticks = 0  # ticks that applied the safe command: no command for command_timeout
+        self.delayed: list[tuple[float, float]] = []  # (monotonic release time, command) on their way
         self.command_seq = self.applied_seq = 0  # commands received / the one the last tick applied
         self.state_stamp_ns: int | None = None  # stamp of the newest state published
         self.resetting: str | None = None  # after a terminal state: "reset", then "start"
@@ -390,8 +417,9 @@ class GymBridgeNode(Node):
         self.get_logger().info(f"robot: {self.episodes} episodes of {self.env_id} at {self.rate:g} Hz; "
                                f"{JOINT_STATES_TOPIC} out, {self.command_type} on {COMMAND_TOPIC} in")
 
-    def _publish_joints(self) -> None:
+    def _publish_joints(self, applied: float | None = None) -> None:
         _, self.joint_msg.position, self.joint_msg.velocity = self.robot.joints()
+        self.joint_msg.effort = self.robot.effort(applied)
         self.state_stamp_ns = now_ns(self)
         set_stamp(self.joint_msg, self.state_stamp_ns)
         self.joint_pub.publish(self.joint_msg)
@@ -410,14 +438,43 @@ class GymBridgeNode(Node):
         answered = answered if answered is not None else self.state_stamp_ns
         if answered is not None:
             self.latencies.append((now_ns(self) - answered) * 1e-9)
+        self.commands += 1
+        if self.command_latency or self.command_jitter:  # a slow link: it reaches the robot later
+            delay = self.command_latency + float(self.rng.uniform(0.0, self.command_jitter))
+            self.delayed.append((time.monotonic() + delay, value))
+            return
         self.command, self.command_seq = value, self.command_seq + 1
         self.command_at = time.monotonic()
-        self.commands += 1
+
+    def _take_commands(self) -> None:
+        """Commands that reached the node but whose callback has not run yet: a driver reads its
+        input at the tick (an executor runs a due timer before waiting messages), so the tick holds
+        the newest command received before it, as a log's receive times say.
+        """
+        sub = self.command_sub
+        while True:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return
+            self.on_command(taken[0])
+
+    def _release_commands(self) -> None:
+        """Commands whose delay has passed reach the robot; the one released last is held."""
+        now = time.monotonic()
+        released = [c for c in self.delayed if c[0] <= now]
+        if released:
+            self.delayed = [c for c in self.delayed if c[0] > now]
+            self.command, self.command_seq = max(released)[1], self.command_seq + len(released)
+            self.command_at = now
 
     def on_tick(self) -> None:
         """One control period: apply the newest command, step, publish the state."""
         if self.state == "finished":
             return
+        self._take_commands()
+        if self.delayed:
+            self._release_commands()
         if self.command is None:
             if time.monotonic() - self.started > self.startup_timeout:
                 self.get_logger().error(f"no command on '{COMMAND_TOPIC}' in {self.startup_timeout:.0f}s")
@@ -454,7 +511,7 @@ class GymBridgeNode(Node):
         _, reward, terminated, truncated, _ = self.env.step(self.robot.action(command))
         self.steps += 1
         self.episode_return += float(reward)
-        self._publish_joints()
+        self._publish_joints(command)
         if terminated or truncated:
             self.stale_per_episode.append(self.episode_stale)
             self.episode_stale = 0
