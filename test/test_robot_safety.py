@@ -142,7 +142,8 @@ def test_a_mapping_that_does_not_fit_the_robot_at_start_ends_the_node(graph, tmp
     assert "no joint 'polle'" in reason and commands == 0
     imu = variant(tmp_path, "imu.yaml", ("sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu"),
                   ("[position.cart, velocity.cart, position.pole, velocity.pole]",
-                   "[angular_velocity.x, angular_velocity.y, angular_velocity.z, linear_acceleration.x]"))
+                   "[angular_velocity.x, angular_velocity.y, angular_velocity.z, linear_acceleration.x]"),
+                  ("field: effort.cart", "field: linear_acceleration.y"))  # the applied-command source too
     reason, commands = start_mapping_error(imu, checkpoint, robot)
     assert commands == 0  # no JointState reaches an Imu subscription
     assert reason.startswith("/joint_states is published as sensor_msgs/msg/JointState")
