@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from cq2l_ros.envs import ENVS
-from cq2l_ros.fileio import write_atomic
+from cq2l_ros.fileio import InputFileError, read_bytes_bounded, write_atomic
 from cq2l_ros.qfunctions import MLPQ, QFunction, QuantumEnsemble, QuantumQ, SingleQubitQ, build_qfunction
 from cq2l_ros.quantum import FINAL_GATES, LAYER_GATES
 from cq2l_ros.quantum.density import NoiseModel, noisy_q_values
@@ -307,13 +307,10 @@ class Checkpoint:
     def load(cls, path: str | os.PathLike) -> Checkpoint:
         """Read and validate a checkpoint file."""
         path = Path(path)
-        try:
-            size = path.stat().st_size
-            if size > MAX_BYTES:
-                raise CheckpointError(f"{path}: larger than {MAX_BYTES} bytes")
-            data = path.read_bytes()
-        except OSError as err:
-            raise CheckpointError(f"{path}: cannot read: {err.strerror or err}") from None
+        try:  # a regular file of at most MAX_BYTES: a device, FIFO or directory has no size to check
+            data = read_bytes_bounded(path, MAX_BYTES, "a checkpoint")
+        except InputFileError as err:
+            raise CheckpointError(str(err)) from None
         return cls.from_json(data, str(path))
 
 

@@ -1,8 +1,11 @@
-"""Small file helpers: atomic writes (a reader sees the old file or the new one, never half)."""
+"""Small file helpers: atomic writes (a reader sees the old file or the new one, never half), and
+bounded reads of the files a user gives (regular files only, at most N bytes, UTF-8).
+"""
 
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 
@@ -68,3 +71,84 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # exists, owned by someone else
         return True
     return True
+
+
+# ---- bounded reads of the files a user gives ------------------------------------------------
+
+#: The largest settings file read (YAML or JSON): task, robot mapping, noise and config files
+#: are a few KB; 1 MiB leaves room and parses in well under a second.
+MAX_SETTINGS_BYTES = 1 << 20
+#: Longest part of a message that comes from the input (a value, a tag, a parser's complaint).
+MAX_QUOTED_CHARS = 160
+
+
+class InputFileError(ValueError):
+    """A file that cannot be read as input: missing, not a regular file, too large, not UTF-8
+    text, or (``cq2l_ros.yamlio``) not acceptable YAML. The message is one line and quotes at
+    most ``MAX_QUOTED_CHARS`` characters of the input.
+    """
+
+
+def shorten(text: str, limit: int = MAX_QUOTED_CHARS) -> str:
+    """``text`` on one line, cut to ``limit`` characters (``...`` marks a cut)."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _kind(mode: int) -> str:
+    kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+             (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+    return next((name for test, name in kinds if test(mode)), "not a regular file")
+
+
+def read_bytes_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the file") -> bytes:
+    """The bytes of the regular file ``path`` (a symlink is followed), at most ``max_bytes``.
+
+    ``InputFileError`` (one line) if it cannot be opened, is not a regular file (a directory,
+    FIFO, device or socket: their ``stat`` sizes say nothing, and reading one may block or
+    never end) or holds more than ``max_bytes`` bytes. ``what`` names the file's kind in the
+    message (``"a task file"``). The file is opened non-blocking, so a FIFO swapped in after the
+    type check cannot block, and its type is checked again on the open descriptor.
+    """
+    name = os.fspath(path)
+    try:
+        mode = os.stat(name).st_mode  # before opening: opening a device can have effects
+        if stat.S_ISREG(mode):
+            fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as err:
+        raise InputFileError(f"{name}: cannot read: {err.strerror or err}") from None
+    if not stat.S_ISREG(mode):
+        link = "a symlink to " if os.path.islink(name) else ""
+        raise InputFileError(f"{name}: not a regular file ({link}{_kind(mode)}); {what} must be a regular file")
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise InputFileError(f"{name}: not a regular file ({_kind(info.st_mode)}); {what} must be a regular file")
+        if info.st_size > max_bytes:
+            raise InputFileError(f"{name}: larger than {max_bytes} bytes, the limit for {what}")
+        chunks, total = [], 0
+        while total <= max_bytes:  # read one byte past the limit: a file that grew is refused too
+            chunk = os.read(fd, min(max_bytes + 1 - total, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+    except OSError as err:
+        raise InputFileError(f"{name}: cannot read: {err.strerror or err}") from None
+    finally:
+        os.close(fd)
+    if total > max_bytes:
+        raise InputFileError(f"{name}: larger than {max_bytes} bytes, the limit for {what}")
+    return b"".join(chunks)
+
+
+def read_text_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the file") -> str:
+    """The UTF-8 text of the regular file ``path``, at most ``max_bytes`` bytes
+    (:func:`read_bytes_bounded`); ``InputFileError`` also if it is not UTF-8.
+    """
+    data = read_bytes_bounded(path, max_bytes, what)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise InputFileError(f"{os.fspath(path)}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset "
+                             f"{err.start}); {what} must be UTF-8 text") from None

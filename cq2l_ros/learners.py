@@ -189,14 +189,19 @@ def env_config_settings(env_id: str) -> dict[str, Any]:
     that are ``LearnerConfig`` settings, by name), with ``max_updates`` as ``schedule_steps``
     when it names an end (> 0). ``{}`` for an environment without a config file.
     """
-    import yaml
-
     from cq2l_ros.resources import config_file
+    from cq2l_ros.yamlio import read_yaml_file
 
     try:
         path = config_file(env_id)
-        params = yaml.safe_load(path.read_text())["trainer_node"]["ros__parameters"]
     except (KeyError, FileNotFoundError):
+        return {}
+    if not path.exists():
+        return {}
+    obj = read_yaml_file(path, "a config file")  # InputFileError (one line) for a damaged file
+    node = obj.get("trainer_node") if isinstance(obj, dict) else None
+    params = node.get("ros__parameters") if isinstance(node, dict) else None
+    if not isinstance(params, dict):
         return {}
     found = {s.name: s.kind(params[s.name]) for s in settings() if s.name in params}
     if params.get("max_updates"):

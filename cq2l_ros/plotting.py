@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -21,10 +22,14 @@ from typing import Any
 
 import numpy as np
 
+from cq2l_ros.fileio import InputFileError, read_text_bounded, shorten
+
 #: Files of a ``cq2l train`` run folder that ``cq2l plot`` reads, and the figure it writes.
 CURVE_NAME = "curve.csv"
 SELECTION_NAME = "selection.json"
 FIGURE_NAME = "curve.png"
+#: Largest run file ``cq2l plot`` reads (a curve row is under 100 bytes: room for 600,000 evaluations).
+MAX_RUN_FILE_BYTES = 64 << 20
 
 MISSING_MATPLOTLIB = "plotting needs matplotlib: pip install matplotlib (or the package's study extra)"
 
@@ -51,10 +56,12 @@ def read_curve(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """A ``curve.csv`` (``training.write_curve_csv``) as a frame: column name -> float array."""
     path = Path(path)
     try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            rows = list(csv.DictReader(handle))
-    except OSError as err:
-        raise PlotError(f"{path}: cannot read: {err.strerror or err}") from None
+        rows = list(csv.DictReader(io.StringIO(read_text_bounded(path, MAX_RUN_FILE_BYTES, "a learning curve"),
+                                               newline="")))
+    except InputFileError as err:
+        raise PlotError(str(err)) from None
+    except csv.Error as err:
+        raise PlotError(f"{path}: not a learning curve: {shorten(str(err))}") from None
     if not rows:
         raise PlotError(f"{path}: no curve points")
     try:
@@ -69,11 +76,14 @@ def read_selection(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     if not path.exists():
         return None
     try:
-        report = json.loads(path.read_text(encoding="utf-8"))
+        report = json.loads(read_text_bounded(path, MAX_RUN_FILE_BYTES, "a selection report"))
         if not isinstance(report, dict) or not isinstance(report.get("candidates"), list):
             raise ValueError("no candidates")
-    except (OSError, ValueError) as err:
-        raise PlotError(f"{path}: not a selection report: {err}") from None
+    except InputFileError as err:
+        raise PlotError(str(err)) from None
+    except (ValueError, RecursionError) as err:
+        reason = "nested too deeply" if isinstance(err, RecursionError) else shorten(str(err))
+        raise PlotError(f"{path}: not a selection report: {reason}") from None
     return report
 
 

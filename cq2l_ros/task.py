@@ -46,12 +46,12 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cq2l_ros.envs import ENVS
+from cq2l_ros.fileio import InputFileError
 from cq2l_ros.quantum.statevector import MAX_QUBITS
 
 #: Input encodings of the circuit: RX(lam * s) (the paper's runs) or RX(arctan(lam * s)) (Eq. 5).
@@ -279,22 +279,12 @@ class TaskSpec:
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> TaskSpec:
         """A task file (module docstring); ``TaskError`` with one line naming the file."""
-        import yaml
+        from cq2l_ros.yamlio import read_yaml_file  # here: importing the package needs no yaml
 
-        path = Path(path)
         try:
-            text = path.read_text()
-        except OSError as err:
-            raise TaskError(f"{path}: cannot read: {err.strerror or err}") from None
-        except UnicodeDecodeError:
-            raise TaskError(f"{path}: not a text file") from None
-        try:
-            obj = yaml.safe_load(text)
-        except yaml.YAMLError as err:
-            mark = getattr(err, "problem_mark", None)
-            where = f" at line {mark.line + 1}" if mark is not None else ""
-            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-            raise TaskError(f"{path}: not valid YAML{where}: {problem}") from None
+            obj = read_yaml_file(path, "a task file")
+        except InputFileError as err:
+            raise TaskError(str(err)) from None
         return cls.from_dict(obj, str(path))
 
 

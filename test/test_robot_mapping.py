@@ -210,7 +210,7 @@ def test_from_yaml_names_the_file(tmp_path):
         RobotMapping.from_yaml(bad)
     broken = tmp_path / "broken.yaml"
     broken.write_text("observation: [\n")
-    with pytest.raises(MappingError, match=r"not valid YAML \(line"):
+    with pytest.raises(MappingError, match=r"not valid YAML at line 2"):  # the format of every YAML file
         RobotMapping.from_yaml(broken)
     with pytest.raises(MappingError, match="cannot read"):
         RobotMapping.from_yaml(tmp_path / "missing.yaml")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import weakref
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from cq2l_ros.fileio import MAX_SETTINGS_BYTES, InputFileError, read_text_bounded, shorten
 from cq2l_ros.quantum.statevector import check_qubits, pauli_z_product_signs, ring_pairs, rx, ry, rz
 
 
@@ -58,7 +60,7 @@ class NoiseModel:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-                raise NoiseError(f"noise {f.name} must be a number in [0, 1], got {value!r}")
+                raise NoiseError(f"noise {f.name} must be a number in [0, 1], got {shorten(repr(value), 60)}")
             object.__setattr__(self, f.name, float(value))
 
     @property
@@ -76,10 +78,21 @@ class NoiseModel:
         if not isinstance(values, dict):
             raise NoiseError(f"{source}: a noise model is a mapping of rates, got {type(values).__name__}")
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
+        unknown = sorted(set(values) - known, key=repr)  # keys of a parsed file may be of any type
         if unknown:
-            raise NoiseError(f"{source}: unknown noise rate {unknown[0]!r}; known: {', '.join(sorted(known))}")
+            raise NoiseError(f"{source}: unknown noise rate {shorten(repr(unknown[0]), 60)}; "
+                             f"known: {', '.join(sorted(known))}")
         return cls(**values)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's pairs as a dict; ``ValueError`` for a key given twice (the last would win)."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        twice = next(key for key, _ in pairs if key in seen or seen.add(key))
+        raise ValueError(f"the key {shorten(repr(twice), 60)} is given twice in one object")
+    return obj
 
 
 def parse_noise(spec: str) -> NoiseModel:
@@ -90,23 +103,26 @@ def parse_noise(spec: str) -> NoiseModel:
     if not spec:
         return NoiseModel()
     path = Path(spec)
-    if "=" not in spec or path.is_file():
+    if "=" not in spec or os.path.isfile(spec):  # os.path: False (not OSError) for a name too long
         try:
-            text = path.read_text()
-        except OSError as err:
-            raise NoiseError(f"noise {spec!r}: neither rate=value pairs nor a readable file ({err.strerror or err})") from None
+            text = read_text_bounded(path, MAX_SETTINGS_BYTES, "a noise file")
+        except InputFileError as err:
+            reason = str(err).removeprefix(f"{path}: ")
+            raise NoiseError(f"noise {shorten(repr(spec), 80)}: neither rate=value pairs nor a usable file "
+                             f"({reason})") from None
         if path.suffix.lower() == ".json":
             try:
-                values = json.loads(text)
-            except ValueError as err:
-                raise NoiseError(f"{path}: not valid JSON: {err}") from None
+                values = json.loads(text, object_pairs_hook=_unique_keys)
+            except (ValueError, RecursionError) as err:
+                reason = "nested too deeply" if isinstance(err, RecursionError) else shorten(str(err))
+                raise NoiseError(f"{path}: not valid JSON: {reason}") from None
         else:
-            import yaml
+            from cq2l_ros.yamlio import load_yaml_bounded  # here: importing the package needs no yaml
 
             try:
-                values = yaml.safe_load(text)
-            except yaml.YAMLError as err:
-                raise NoiseError(f"{path}: not valid YAML: {err}") from None
+                values = load_yaml_bounded(text, str(path))
+            except InputFileError as err:
+                raise NoiseError(str(err)) from None
         return NoiseModel.from_dict(values, str(path))
     values: dict[str, Any] = {}
     for item in spec.split(","):
@@ -114,9 +130,9 @@ def parse_noise(spec: str) -> NoiseModel:
         try:
             values[key.strip()] = float(value)
         except ValueError:
-            raise NoiseError(f"noise: {item!r} is not rate=number") from None
+            raise NoiseError(f"noise: {shorten(repr(item), 60)} is not rate=number") from None
         if not sep:
-            raise NoiseError(f"noise: {item!r} is not rate=number")
+            raise NoiseError(f"noise: {shorten(repr(item), 60)} is not rate=number")
     return NoiseModel.from_dict(values, "noise")
 
 

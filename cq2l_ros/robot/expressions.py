@@ -4,7 +4,8 @@ Robot logs rarely carry a reward, so a mapping gives one as an expression such a
 ``"1.0 - abs(nx2)"`` or ``"abs(nx2) > 0.2095 or abs(nx0) > 2.4"``. Nothing is ever passed to
 ``eval``: the text is parsed with :mod:`ast` and only a whitelist of nodes is accepted —
 
-- numbers (``True``/``False`` too) and the constants ``pi``, ``e``, ``inf``;
+- numbers (``True``/``False`` too) within float64's range (``1e999`` is an error: write ``inf``)
+  and the constants ``pi``, ``e``, ``inf``;
 - the names the caller allows (for a mapping: ``x0..x{D-1}`` for the observation, ``nx0..``
   for the next observation, and each named field ``NAME`` with ``next_NAME``);
 - ``+ - * / // % **``, unary ``-``/``+``, comparisons (chains too), ``and``/``or``/``not``,
@@ -23,10 +24,13 @@ from __future__ import annotations
 
 import ast
 import math
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from cq2l_ros.fileio import shorten
 
 #: Longest accepted expression text (a guard against pathological nesting).
 MAX_LENGTH = 2000
@@ -78,6 +82,11 @@ class ExpressionError(ValueError):
     """An expression that cannot be used; the message is one line."""
 
 
+def _quoted(text: str) -> str:
+    """The expression for a message: its repr, cut to 80 characters (texts run to ``MAX_LENGTH``)."""
+    return shorten(repr(text), 80)
+
+
 @dataclass(frozen=True)
 class Expression:
     """A parsed, checked expression; :meth:`evaluate` computes it over arrays."""
@@ -93,6 +102,9 @@ class Expression:
         ``what`` names the expression in messages (e.g. ``"reward"``).
         """
         if isinstance(text, bool) or isinstance(text, (int, float)):
+            if not isinstance(text, bool) and not _finite_float64(text):  # before repr: 10**5000 has none
+                reason = "infinite" if isinstance(text, float) and math.isinf(text) else _beyond(text)
+                raise ExpressionError(f"{what}: the number is {reason}")
             text = repr(text)
         if not isinstance(text, str):
             raise ExpressionError(f"{what}: must be a string or a number, got {type(text).__name__}")
@@ -104,13 +116,13 @@ class Expression:
             tree = ast.parse(text.strip(), mode="eval")
         except (SyntaxError, ValueError, RecursionError, MemoryError) as err:
             reason = getattr(err, "msg", None) or type(err).__name__
-            raise ExpressionError(f"{what}: cannot parse {text!r}: {reason}") from None
+            raise ExpressionError(f"{what}: cannot parse {_quoted(text)}: {shorten(reason, 100)}") from None
         allowed = frozenset(allowed)
         used: set[str] = set()
         try:
             _check(tree.body, allowed, used, what, text)
         except RecursionError:
-            raise ExpressionError(f"{what}: {text!r} is nested too deeply") from None
+            raise ExpressionError(f"{what}: {_quoted(text)} is nested too deeply") from None
         return cls(text, tree, frozenset(used))
 
     def evaluate(self, env: Mapping[str, np.ndarray | float], n: int) -> np.ndarray:
@@ -123,7 +135,7 @@ class Expression:
         value = np.broadcast_to(np.asarray(value, dtype=np.float64), (n,)).copy()
         bad = np.flatnonzero(~np.isfinite(value))
         if bad.size:
-            raise ExpressionError(f"{self.text!r} is {value[bad[0]]} at row {int(bad[0])} (of {n})")
+            raise ExpressionError(f"{_quoted(self.text)} is {value[bad[0]]} at row {int(bad[0])} (of {n})")
         return value
 
     def evaluate_bool(self, env: Mapping[str, np.ndarray | float], n: int) -> np.ndarray:
@@ -131,14 +143,29 @@ class Expression:
         return self.evaluate(env, n) != 0
 
 
+def _finite_float64(value: int | float) -> bool:
+    """True if ``value`` is a finite float64 (a Python int may be far larger)."""
+    return abs(value) <= sys.float_info.max if isinstance(value, int) else math.isfinite(value)
+
+
+def _beyond(value: int | float) -> str:
+    if isinstance(value, int):
+        return f"an integer of {value.bit_length()} bits, beyond float64's range (about 1.8e308)"
+    return "not a number (nan)" if math.isnan(value) else "beyond float64's range (write inf for infinity)"
+
+
 def _check(node: ast.AST, allowed: frozenset[str], used: set[str], what: str, text: str) -> None:
     def fail(reason: str) -> None:
-        raise ExpressionError(f"{what}: {text!r}: {reason}")
+        raise ExpressionError(f"{what}: {_quoted(text)}: {reason}")
 
     if isinstance(node, ast.Constant):
-        if isinstance(node.value, bool) or isinstance(node.value, (int, float)):
+        if isinstance(node.value, bool):
             return
-        fail(f"only numbers are allowed, not {node.value!r}")
+        if isinstance(node.value, (int, float)):
+            if not _finite_float64(node.value):  # evaluated as float64: 1e999 is inf, 10**400 overflows
+                fail(f"a number literal is {_beyond(node.value)}")
+            return
+        fail(f"only numbers are allowed, not {shorten(repr(node.value), 40)}")
     elif isinstance(node, ast.Name):
         if node.id in allowed:
             used.add(node.id)
@@ -147,7 +174,7 @@ def _check(node: ast.AST, allowed: frozenset[str], used: set[str], what: str, te
                 fail(f"{node.id} is a function; call it")
             shown = sorted(allowed, key=lambda s: (len(s), s))
             listed = ", ".join(shown[:12]) + (", ..." if len(shown) > 12 else "")
-            fail(f"unknown name {node.id!r} (names: {listed or 'none'}; constants: pi, e, inf)")
+            fail(f"unknown name {shorten(repr(node.id), 40)} (names: {listed or 'none'}; constants: pi, e, inf)")
     elif isinstance(node, ast.BinOp):
         if type(node.op) not in _BINARY:
             fail(f"operator {type(node.op).__name__} is not allowed")
@@ -172,7 +199,7 @@ def _check(node: ast.AST, allowed: frozenset[str], used: set[str], what: str, te
     elif isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
-            fail(f"unknown function {name!r} (functions: {', '.join(sorted(FUNCTIONS))})")
+            fail(f"unknown function {shorten(repr(name), 40)} (functions: {', '.join(sorted(FUNCTIONS))})")
         if node.keywords or any(isinstance(a, ast.Starred) for a in node.args):
             fail(f"{node.func.id}() takes positional arguments only")
         _, least, most = FUNCTIONS[node.func.id]

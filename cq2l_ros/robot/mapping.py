@@ -75,6 +75,7 @@ from typing import Any
 
 import numpy as np
 
+from cq2l_ros.fileio import InputFileError
 from cq2l_ros.robot.expressions import Expression, ExpressionError
 
 NUMERIC = {
@@ -446,17 +447,13 @@ class RobotMapping:
     @classmethod
     def from_yaml(cls, path: str | os.PathLike, typestore: Any = None) -> RobotMapping:
         """A mapping from a YAML file; ``MappingError`` naming the file and the key."""
-        import yaml
+        from cq2l_ros.yamlio import read_yaml_file  # here: importing the package needs no yaml
 
         path = Path(path)
         try:
-            obj = yaml.safe_load(path.read_text())
-        except OSError as err:
-            raise MappingError(f"{path}: cannot read: {err.strerror or err}") from None
-        except yaml.YAMLError as err:
-            mark = getattr(err, "problem_mark", None)
-            where = f" (line {mark.line + 1})" if mark is not None else ""
-            raise MappingError(f"{path}: not valid YAML{where}") from None
+            obj = read_yaml_file(path, "a mapping file")
+        except InputFileError as err:
+            raise MappingError(str(err)) from None
         try:
             mapping = cls(obj, typestore)
         except MappingError as err:
