@@ -75,7 +75,7 @@ from typing import Any
 
 import numpy as np
 
-from cq2l_ros.fileio import InputFileError
+from cq2l_ros.fileio import InputFileError, shorten
 from cq2l_ros.robot.expressions import Expression, ExpressionError
 
 NUMERIC = {
@@ -456,8 +456,8 @@ class RobotMapping:
             raise MappingError(str(err)) from None
         try:
             mapping = cls(obj, typestore)
-        except MappingError as err:
-            raise MappingError(f"{path}: {err}") from None
+        except MappingError as err:  # cut: a message may quote a large value of the file
+            raise MappingError(f"{path}: {shorten(str(err), 200)}") from None
         mapping.path = str(path)
         return mapping
 
