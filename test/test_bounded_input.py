@@ -281,9 +281,9 @@ def test_hostile_files_through_every_loader_fail_in_one_short_line(tmp_path_fact
 @PROPERTY
 @given(st.sampled_from(sorted(LOADERS)), st.sampled_from(FILE_KINDS))
 def test_every_loader_refuses_what_is_not_a_regular_file(tmp_path_factory, kind, file_kind):
+    assume(not (file_kind.startswith("oversize") and kind == "checkpoint"))  # 32 MB per example: a test of its own
     load, error, _, _ = LOADERS[kind]
-    path = _make(file_kind, tmp_path_factory.mktemp(kind), 1 << 20 if kind != "checkpoint" else 32 << 20)
-    assume(not (file_kind.startswith("oversize") and kind == "checkpoint"))  # 32 MB per example: the concrete test
+    path = _make(file_kind, tmp_path_factory.mktemp(kind), 1 << 20)
     assert isinstance(outcome(lambda: load(path), error), error)
 
 
@@ -343,7 +343,7 @@ BROKEN = {
     "noise nested 5000 deep": ("noise", "n.yaml", "depol1: " + "[" * 5000 + "]" * 5000),
     "noise duplicate key": ("noise", "n.yaml", "depol1: 0.1\ndepol1: 0.2\n"),
     "noise 5000-digit integer": ("noise", "n.yaml", "depol1: " + "9" * 5000),
-    "noise keys of mixed type": ("noise", "n.yaml", "1: 0.1\ndepol1: 0.2\n"),
+    "noise keys of mixed type": ("noise", "n.yaml", "1: 0.1\nx: 0.2\n"),
     "noise not UTF-8": ("noise", "n.yaml", b"depol1: 0.1 # \xff\n"),
     "noise JSON nested 100000 deep": ("noise", "n.json", "[" * 100_000 + "]" * 100_000),
     "noise JSON duplicate key": ("noise", "n.json", '{"depol1": 0.1, "depol1": 0.2}'),
@@ -435,3 +435,15 @@ def test_the_config_reader_keeps_reading_the_shipped_settings():
 
     settings_ = env_config_settings("MountainCar-v0")
     assert settings_ and json.dumps(settings_)
+
+
+def test_a_checkpoint_over_the_limit_is_refused_unread(tmp_path):
+    from cq2l_ros.checkpoint import MAX_BYTES
+
+    big = tmp_path / "big.json"
+    with open(big, "wb") as handle:
+        handle.truncate(MAX_BYTES + 1)  # sparse: no disk space used
+    (tmp_path / "link.json").symlink_to(big)
+    for path in (big, tmp_path / "link.json"):
+        err = outcome(lambda path=path: Checkpoint.load(path), CheckpointError, seconds=1.0)
+        assert isinstance(err, CheckpointError) and f"larger than {MAX_BYTES} bytes" in str(err)

@@ -94,3 +94,26 @@ def test_non_finite_value_names_the_row():
         expr.evaluate(ENV, 3)
     with pytest.raises(ExpressionError, match="at row 2"):
         Expression.parse("1 / x1", NAMES).evaluate(ENV, 3)
+
+
+@pytest.mark.parametrize("text", ["x0 + 1" + "0" * 400, "0x" + "f" * 300, "x0 < 1e999", "-1e400", 10 ** 400,
+                                  float("nan"), float("inf")],
+                         ids=["400 digits", "hex", "1e999", "-1e400", "10**400", "nan", "inf"])
+def test_numbers_beyond_float64_are_refused_when_loaded(text):
+    # evaluated as float64: 10**400 overflowed (OverflowError) and 1e999 became inf, rows later
+    with pytest.raises(ExpressionError, match="beyond float64|not a number|infinite") as info:
+        Expression.parse(text, NAMES, "reward")
+    assert len(str(info.value)) < 300 and "\n" not in str(info.value)
+
+
+def test_the_largest_float64_and_the_constant_inf_still_load():
+    assert Expression.parse("x0 < 1.7976931348623157e308", NAMES).evaluate(ENV, 3).tolist() == [1, 1, 1]
+    assert Expression.parse(10 ** 308, NAMES).evaluate(ENV, 1).tolist() == [1e308]
+    assert Expression.parse("clip(x0, -inf, 0)", NAMES).evaluate(ENV, 3).tolist() == [-2, 0, 0]
+
+
+def test_messages_quote_a_long_expression_briefly():
+    for text in ["q" * 1900, "x0 + " * 300 + "bad", "(" * 1000 + "x0"]:
+        with pytest.raises(ExpressionError) as info:
+            Expression.parse(text, NAMES)
+        assert len(str(info.value)) < 300, str(info.value)[:400]
