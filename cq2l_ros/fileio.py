@@ -101,6 +101,20 @@ def _kind(mode: int) -> str:
     return next((name for test, name in kinds if test(mode)), "not a regular file")
 
 
+def require_regular_file(path: str | os.PathLike, what: str = "the file") -> None:
+    """``InputFileError`` (one line) unless ``path`` (a symlink followed) is a regular file:
+    a FIFO blocks its reader, a device may never end, a directory is no file.
+    """
+    name = os.fspath(path)
+    try:
+        mode = os.stat(name).st_mode
+    except OSError as err:
+        raise InputFileError(f"{name}: cannot read: {err.strerror or err}") from None
+    if not stat.S_ISREG(mode):
+        link = "a symlink to " if os.path.islink(name) else ""
+        raise InputFileError(f"{name}: not a regular file ({link}{_kind(mode)}); {what} must be a regular file")
+
+
 def read_bytes_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the file") -> bytes:
     """The bytes of the regular file ``path`` (a symlink is followed), at most ``max_bytes``.
 
@@ -111,15 +125,11 @@ def read_bytes_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the
     type check cannot block, and its type is checked again on the open descriptor.
     """
     name = os.fspath(path)
+    require_regular_file(name, what)  # before opening: opening a device can have effects
     try:
-        mode = os.stat(name).st_mode  # before opening: opening a device can have effects
-        if stat.S_ISREG(mode):
-            fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0))
+        fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as err:
         raise InputFileError(f"{name}: cannot read: {err.strerror or err}") from None
-    if not stat.S_ISREG(mode):
-        link = "a symlink to " if os.path.islink(name) else ""
-        raise InputFileError(f"{name}: not a regular file ({link}{_kind(mode)}); {what} must be a regular file")
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):

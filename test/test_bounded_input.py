@@ -447,3 +447,32 @@ def test_a_checkpoint_over_the_limit_is_refused_unread(tmp_path):
     for path in (big, tmp_path / "link.json"):
         err = outcome(lambda path=path: Checkpoint.load(path), CheckpointError, seconds=1.0)
         assert isinstance(err, CheckpointError) and f"larger than {MAX_BYTES} bytes" in str(err)
+
+
+@pytest.mark.parametrize("file_kind", ["fifo", "dev-zero"])
+@pytest.mark.parametrize("where", ["metadata.yaml", "data.mcap", "bag.mcap"])
+def test_a_bag_whose_files_are_not_regular_is_a_bag_error(tmp_path, file_kind, where):
+    from cq2l_ros.data.bags import BagError, scan_bag
+    from cq2l_ros.robot.bags import bag_topics
+
+    made = _make(file_kind, tmp_path, 0)
+    if where == "bag.mcap":  # a single storage file named on the command line
+        bag = made.rename(tmp_path / where)
+    else:  # a file inside a bag directory, which the rosbags reader opens
+        bag = tmp_path / "bag"
+        bag.mkdir()
+        made.rename(bag / where)
+    for read in (scan_bag, bag_topics):
+        err = outcome(lambda read=read: read(bag), BagError, seconds=2.0)
+        assert isinstance(err, BagError) and "not a regular file" in str(err), err
+
+
+def test_cq2l_info_of_a_bag_with_a_fifo_exits_2_with_one_line(tmp_path):
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    os.mkfifo(bag / "metadata.yaml")
+    done, seconds = _cq2l("info", str(bag))
+    assert done.returncode == 2, done.stderr[-2000:]
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not a regular file" in lines[0], done.stderr[-2000:]
+    assert seconds < 30

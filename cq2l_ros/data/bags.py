@@ -28,6 +28,7 @@ from cq2l_ros.data.codec import (
     serialize_float32_multiarray_cdr,
 )
 from cq2l_ros.data.dataset import Transitions, row_width
+from cq2l_ros.fileio import InputFileError, require_regular_file
 
 TOPIC = "/cq2l/transitions"
 MSGTYPE = "std_msgs/msg/Float32MultiArray"
@@ -214,6 +215,13 @@ def _open_storage(path: Path):
 
     if not path.is_dir() and path.suffix not in (".mcap", ".db3"):
         raise BagError(f"{path}: not a rosbag2 directory, .mcap or .db3 file")
+    opened = [path] if not path.is_dir() else [f for f in path.iterdir() if f.name == "metadata.yaml"
+                                               or f.suffix in (".mcap", ".db3")]
+    try:  # the files the reader opens: a FIFO would block it, a device never end
+        for file in opened:
+            require_regular_file(file, "a bag's file")
+    except InputFileError as err:
+        raise BagError(str(err)) from None
     reader = Reader(path)
     reader.open()
     custom = reader.storage.metadata.custom or {}
