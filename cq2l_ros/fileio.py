@@ -98,7 +98,7 @@ def shorten(text: str, limit: int = MAX_QUOTED_CHARS) -> str:
 def _kind(mode: int) -> str:
     kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
              (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-    return next((name for test, name in kinds if test(mode)), "not a regular file")
+    return next((name for test, name in kinds if test(mode)), "another kind of file")
 
 
 def require_regular_file(path: str | os.PathLike, what: str = "the file") -> None:

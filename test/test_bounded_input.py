@@ -476,3 +476,12 @@ def test_cq2l_info_of_a_bag_with_a_fifo_exits_2_with_one_line(tmp_path):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "not a regular file" in lines[0], done.stderr[-2000:]
     assert seconds < 30
+
+
+def test_a_fifo_swapped_in_after_the_type_check_neither_blocks_nor_is_read(tmp_path, monkeypatch):
+    import cq2l_ros.fileio as fileio
+
+    os.mkfifo(tmp_path / "swapped.yaml")
+    monkeypatch.setattr(fileio, "require_regular_file", lambda path, what: None)  # the check passed, then a swap
+    err = outcome(lambda: fileio.read_text_bounded(tmp_path / "swapped.yaml", 100), fileio.InputFileError, seconds=1.0)
+    assert isinstance(err, fileio.InputFileError) and "(a FIFO)" in str(err)
