@@ -1,6 +1,8 @@
 """Writes test/data/reference_updates.json: parameters after 12 CQ2L / VQ-DQN updates per
 environment circuit and encoding, computed by the numpy core before the compiled kernels
-existed (commit 240313a). test_kernels checks that both backends still reproduce them.
+existed (commit 240313a). test_kernels checks that both backends still reproduce them, to a
+tolerance derived from rounding (the file holds the bits of one CPU's BLAS; another CPU's
+kernels round differently, and Adam amplifies the last bits).
 
     CQ2L_BACKEND=numpy .venv/bin/python benchmarks/make_reference_updates.py
 """
@@ -8,7 +10,9 @@ existed (commit 240313a). test_kernels checks that both backends still reproduce
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -18,14 +22,27 @@ from cq2l_ros.learners import Learner, make_config
 CASES = [(env, enc, name) for env in ("CartPole-v0", "Acrobot-v1", "MountainCar-v0")
          for enc in ("linear", "arctan") for name in ("cq2l", "vqdqn")]
 UPDATES = 12
+BATCH = 16
+
+#: Changes a step's gradients before Adam applies them (``{name: array} -> {name: array}``).
+GradientChange = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
 
 
-def reference_learner(env_id: str, encoding: str, learner: str) -> Learner:
-    """The learner of one case after ``UPDATES`` updates on seeded synthetic batches."""
-    trained = Learner(make_config(learner, env_id=env_id, encoding=encoding, seed=3))
+def reference_learner(env_id: str, encoding: str, learner: str, change_gradients: GradientChange | None = None,
+                      **overrides: Any) -> Learner:
+    """The learner of one case after ``UPDATES`` updates on seeded synthetic batches.
+
+    ``change_gradients`` (for the tests' rounding analysis) sees and may alter each step's
+    gradients; ``overrides`` are further ``make_config`` settings.
+    """
+    trained = Learner(make_config(learner, env_id=env_id, encoding=encoding, seed=3, **overrides))
+    if change_gradients is not None:
+        for optimizer in trained.optimizers.values():
+            step = optimizer.step
+            optimizer.step = lambda grads, lr_scale=1.0, step=step: step(change_gradients(grads), lr_scale)
     rng = np.random.default_rng(5)
     for _ in range(UPDATES):
-        trained.update(random_batch(env_id, 16, rng))
+        trained.update(random_batch(env_id, BATCH, rng))
     return trained
 
 

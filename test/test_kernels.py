@@ -13,7 +13,7 @@ import pytest
 from cq2l_ros.bench import random_batch
 from cq2l_ros.checkpoint import GreedyPolicy
 from cq2l_ros.envs import ENVS
-from cq2l_ros.learners import Learner, make_config
+from cq2l_ros.learners import Learner, default_learning_rates, make_config
 from cq2l_ros.qfunctions import QuantumEnsemble, QuantumQ
 from cq2l_ros.quantum import ReuploadingCircuit
 from cq2l_ros.quantum import backend as backend_module
@@ -21,7 +21,7 @@ from cq2l_ros.quantum import backend as backend_module
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from make_reference_updates import CASES, reference_learner  # noqa: E402
+from make_reference_updates import BATCH, CASES, reference_learner  # noqa: E402
 
 pytest.importorskip("numba")
 
@@ -124,23 +124,128 @@ def test_served_ensemble_equals_numpy(env_id, encoding):
         np.testing.assert_allclose(compiled.q_values(obs), want, atol=1e-12)
 
 
-def _learner(backend, monkeypatch, *case):
+def _learner(backend, monkeypatch, *case, **kwargs):
     monkeypatch.setenv(backend_module.BACKEND_VARIABLE, backend)
-    learner = reference_learner(*case)
+    learner = reference_learner(*case, **kwargs)
     assert all(q.circuit.backend == backend for q in learner.networks.values())
     return learner
 
 
+def _params(learner):
+    return {name: {key: value.copy() for key, value in q.params.items()} for name, q in learner.networks.items()}
+
+
+#: Unit roundoff of float64: every IEEE operation is exact to a relative ``u``.
+UNIT_ROUNDOFF = 2.0**-53
+#: Head room of the tolerance over the measured propagation (one draw of signs, gradient scale
+#: taken as the largest element rather than each element's terms).
+HEADROOM = 10.0
+
+
+def rounding_operations(env_id: str, batch: int = BATCH) -> int:
+    """Longest chain of roundings behind one gradient element, numpy path (the compiled one is
+    shorter): per layer, forward a Kronecker product of n factors and two N-term inner
+    products (the layer's matrix and the CZ ring's), backward the same again and the B-row sum
+    of the couplings; then the N-term readout and the batch mean of the loss. A sum of k terms
+    is exact to ``k u`` times the sum of the terms' magnitudes (the standard gamma_k bound),
+    whatever order a CPU's BLAS kernel adds them in.
+    """
+    spec = ENVS[env_id]
+    n, layers, dim = spec.n_qubits, spec.n_layers, 2**spec.n_qubits
+    return 2 * layers * (n + 2 * dim) + layers * batch + dim + batch
+
+
+def gradient_rounding(ops: int, seed: int):
+    """Adds to every gradient element the worst rounding of ``ops`` operations, ``ops u`` times
+    the gradient's scale (its largest element), with a random sign: what another CPU's kernels
+    may change in one step's gradients.
+    """
+    rng = np.random.default_rng(seed)
+
+    def change(grads):
+        return {k: g + ops * UNIT_ROUNDOFF * np.max(np.abs(g)) * rng.choice((-1.0, 1.0), size=np.shape(g))
+                for k, g in grads.items()}
+
+    return change
+
+
+def rounding_tolerances(case, monkeypatch):
+    """Per parameter tensor, how far rounding may move it after the case's updates, and the
+    numpy path's parameters themselves.
+
+    Adam amplifies a gradient error e into a step error of about ``lr e / sqrt(v)`` (its step
+    is the gradient's sign times lr wherever the gradient is small), and a parameter moved by
+    rounding changes the next gradients in turn. Rather than bound that product loosely, the
+    learner is run again with each step's gradients moved by ``gradient_rounding`` (the
+    rounding bound of ``rounding_operations``): the parameters' displacement is the rounding
+    bound carried through Adam and the updates that follow. Tolerance: ``HEADROOM`` times the
+    largest displacement of each tensor over two draws of the signs. A parameter no update
+    touched is compared to a few ulps.
+    """
+    ops = rounding_operations(case[0])
+    exact = _params(_learner("numpy", monkeypatch, *case))
+    moved = [_params(_learner("numpy", monkeypatch, *case, change_gradients=gradient_rounding(ops, seed)))
+             for seed in (0, 1)]
+    tolerances = {name: {key: HEADROOM * max(float(np.max(np.abs(m[name][key] - value))) for m in moved)
+                         for key, value in tensors.items()} for name, tensors in exact.items()}
+    return tolerances, exact
+
+
+def exceeding(got, want, tolerances) -> dict[str, float]:
+    """``{"network/key": largest |got - want| / allowed}`` of the tensors beyond their tolerance
+    (allowed: the tolerance plus 4 ulps of the value).
+    """
+    out = {}
+    for name, tensors in want.items():
+        for key, value in tensors.items():
+            value = np.asarray(value)
+            allowed = tolerances[name][key] + 4 * UNIT_ROUNDOFF * np.abs(value)
+            ratio = float(np.max(np.abs(np.asarray(got[name][key]) - value) / allowed))
+            if ratio > 1:
+                out[f"{name}/{key}"] = ratio
+    return out
+
+
 @pytest.mark.parametrize("case", CASES, ids="/".join)
-def test_learner_updates_reproduce_the_stored_reference_on_both_backends(case, monkeypatch):
-    # Parameters after 12 updates as computed before the compiled kernels existed: the numpy
-    # path is unchanged bit for bit, the compiled one agrees to rounding (Adam amplifies it).
+def test_learner_updates_are_bit_identical_within_one_process(case, monkeypatch):
+    # Bits are compared only here: the same code, CPU and BLAS twice give the same numbers.
+    for backend in ("numpy", "numba"):
+        first, second = (_params(_learner(backend, monkeypatch, *case)) for _ in range(2))
+        for name, tensors in first.items():
+            for key, value in tensors.items():
+                assert np.array_equal(value, second[name][key]), (backend, name, key)
+
+
+@pytest.mark.parametrize("case", CASES, ids="/".join)
+def test_learner_updates_reproduce_the_stored_reference_to_rounding(case, monkeypatch):
+    # The reference is the bits of one CPU's BLAS from before the compiled kernels existed:
+    # the numpy path reproduces it, and the compiled path the numpy path, to rounding.
     stored = json.loads((ROOT / "test/data/reference_updates.json").read_text())["/".join(case)]
-    for backend, tol in (("numpy", 0.0), ("numba", 1e-10)):
-        learner = _learner(backend, monkeypatch, *case)
-        for name, q in learner.networks.items():
-            for key, value in q.params.items():
-                np.testing.assert_allclose(value, stored[name][key], rtol=0, atol=tol, err_msg=(backend, name, key))
+    tolerances, numpy_params = rounding_tolerances(case, monkeypatch)
+    compiled = _params(_learner("numba", monkeypatch, *case))
+    assert exceeding(numpy_params, stored, tolerances) == {}
+    assert exceeding(compiled, numpy_params, tolerances) == {}
+    assert exceeding(compiled, stored, tolerances) == {}
+
+
+@pytest.mark.parametrize("case", CASES[::3], ids="/".join)
+def test_the_rounding_tolerance_still_catches_a_changed_update(case, monkeypatch):
+    # A learning rate changed by one part in a million, or RX and RY swapped in the rotation,
+    # moves the parameters far beyond what rounding can. Measured: the reference (written on an
+    # AVX-512 CPU) and the numpy path on an AMD EPYC without AVX-512 differ by at most 0.7 % of
+    # the tolerance, the compiled and the numpy path by at most 5.4 %.
+    from cq2l_ros.quantum import circuit
+
+    stored = json.loads((ROOT / "test/data/reference_updates.json").read_text())["/".join(case)]
+    tolerances, _ = rounding_tolerances(case, monkeypatch)
+    for group in ("lam", "phi", "nu"):
+        rates = {**default_learning_rates()}
+        rates[group] *= 1 + 1e-6
+        changed = exceeding(_params(_learner("numpy", monkeypatch, *case, learning_rates=rates)), stored, tolerances)
+        assert max(changed.values(), default=0) > 10, (group, changed)  # measured: 665 to 8e6 times
+    original = circuit.rotation_unitaries
+    monkeypatch.setattr(circuit, "rotation_unitaries", lambda angles: original(angles[..., [1, 0, 2]]))
+    assert max(exceeding(_params(_learner("numpy", monkeypatch, *case)), stored, tolerances).values()) > 1e6
 
 
 def test_compiled_learner_stays_with_numpy_over_many_updates(monkeypatch):
@@ -183,7 +288,7 @@ sys.modules["numba"] = None
 import numpy as np
 from cq2l_ros.bench import random_batch
 from cq2l_ros.checkpoint import GreedyPolicy
-from cq2l_ros.learners import Learner, make_config
+from cq2l_ros.learners import Learner, default_learning_rates, make_config
 from cq2l_ros.quantum.backend import selected_backend
 assert selected_backend() == "numpy", selected_backend()
 learner = Learner(make_config("cq2l", env_id="CartPole-v0", seed=0))
