@@ -13,6 +13,10 @@ from cq2l_ros.cli import main
 from cq2l_ros.data.bags import write_bag
 from cq2l_ros.sweep import grid
 
+#: How far rounding may move a parameter in 12 CartPole updates (test_kernels.rounding_tolerances
+#: derives at most 3.2e-8 for 12 updates there): members run in processes of their own, so
+#: they are compared to rounding, not bit for bit.
+ROUNDING = 1e-7
 COMMON = ["--env", "CartPole-v0", "--steps", "12", "--eval-every", "12", "--eval-episodes", "1"]
 
 
@@ -46,9 +50,9 @@ def test_sweep_members_equal_single_runs_and_resume(bag, tmp_path, capsys):
     assert main(["train", bag, *COMMON, "--seed", "1", "--alpha", "1", "--out", str(alone), "--quiet"]) == 0
     capsys.readouterr()
     want, got = params(alone / "checkpoint.json"), params(out / "alpha-1_seed-1" / "checkpoint.json")
-    assert want.keys() == got.keys() and all(np.array_equal(want[k], got[k]) for k in want)
+    assert want.keys() == got.keys() and all(np.allclose(want[k], got[k], rtol=0, atol=ROUNDING) for k in want)
     other = params(out / "alpha-1_seed-0" / "checkpoint.json")
-    assert not all(np.array_equal(want[k], other[k]) for k in want)
+    assert not all(np.allclose(want[k], other[k], rtol=0, atol=ROUNDING) for k in want)
     result = json.loads((out / "alpha-1_seed-1" / "result.json").read_text())
     assert result["alpha"] == 1.0 and result["seed"] == 1 and result["updates"] == 12
     report = json.loads((out / "sweep.json").read_text())
@@ -113,7 +117,7 @@ def test_vectorised_sweep_members_are_the_runs_made_alone(bag, tmp_path, capsys)
     member = out / "learner-cq2l_d_seed-1"
     assert sorted(p.name for p in member.iterdir()) == sorted([p.name for p in alone.iterdir()] + ["result.json"])
     want, got = params(alone / "checkpoint.json"), params(member / "checkpoint.json")
-    assert want.keys() == got.keys() and all(np.allclose(want[k], got[k], rtol=0, atol=1e-9) for k in want)
+    assert want.keys() == got.keys() and all(np.allclose(want[k], got[k], rtol=0, atol=ROUNDING) for k in want)
     result = json.loads((member / "result.json").read_text())
     assert result["vectorised_group"] >= 2 and result["updates"] == 12 and result["learner"] == "cq2l_d"
     assert "vectorised_group" not in json.loads((out / "learner-cql_mlp_seed-1" / "result.json").read_text())

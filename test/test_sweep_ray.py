@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 from test_bags import make_transitions  # noqa: I001
-from test_sweep import COMMON, params
+from test_sweep import COMMON, ROUNDING, params
 
 from cq2l_ros.cli import main
 from cq2l_ros.data.bags import write_bag
@@ -30,4 +30,4 @@ def test_ray_sweep_equals_the_local_pool(tmp_path, capsys):
     assert summary["ok"] == 4 and summary["failed"] == 0
     for name in summary["final_mean_return"]:
         want, got = params(local / name / "checkpoint.json"), params(on_ray / name / "checkpoint.json")
-        assert all(np.array_equal(want[k], got[k]) for k in want)
+        assert all(np.allclose(want[k], got[k], rtol=0, atol=ROUNDING) for k in want)  # other processes

@@ -115,7 +115,11 @@ def test_version_1_checkpoint_loads_with_identical_q_values(name):
     env_id = checkpoint.metadata["env_id"]
     assert checkpoint.task == preset(env_id)
     q = GreedyPolicy(checkpoint).q_values(np.array(reference["obs"]))
-    np.testing.assert_array_equal(q, np.array(reference["q_values"]))
+    # The stored values are one CPU's bits: here a forward pass of at most 200 roundings (the
+    # CartPole circuit's N-term products over 5 layers, or the MLP's) on terms no larger than
+    # the Q-values' scale, with ten-fold head room (2.2e-13 for Q-values of order 1).
+    scale = max(1.0, float(np.max(np.abs(reference["q_values"]))))
+    np.testing.assert_allclose(q, np.array(reference["q_values"]), rtol=0, atol=10 * 200 * 2.0**-53 * scale)
     again = Checkpoint.from_json(checkpoint.to_json())  # rewritten as version 2
     assert json.loads(checkpoint.to_json())["version"] == 2 and again.task == checkpoint.task
     np.testing.assert_array_equal(GreedyPolicy(again).q_values(np.array(reference["obs"])), q)
