@@ -1,6 +1,6 @@
 # Two commands do all set-up on a fresh machine (see README):
 #   make demo   - the main job on the built-in default
-#   make test   - lint + the whole test suite
+#   make test   - lint + the whole test suite (+ its core on the numpy path, numba cache empty)
 # Both create .venv (Python 3.10+, ROS 2 Jazzy from the PyPI wheels) on first use.
 
 PYTHON ?= python3
@@ -24,8 +24,16 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check cq2l_ros test benchmarks scripts launch setup.py
 
+# The core again as a user on another machine runs it: the numpy path (CQ2L_BACKEND=numpy)
+# and the compiled kernels built from an empty numba cache (the tests that force them); about
+# a minute on a quiet machine.
+PORTABLE_TESTS := test/test_quantum.py test/test_qfunctions.py test/test_learners.py test/test_kernels.py \
+	test/test_stacked.py test/test_checkpoint.py test/test_task.py test/test_single_qubit.py test/test_bc.py
+
 test: lint
 	$(BIN)/python -m pytest -q
+	cache=$$(mktemp -d) && CQ2L_BACKEND=numpy NUMBA_CACHE_DIR=$$cache $(BIN)/python -m pytest -q $(PORTABLE_TESTS); \
+		status=$$?; rm -rf $$cache; exit $$status
 
 # Ray is heavy and optional: the default test run skips its test (and says so); this runs it.
 test-ray: $(STAMP)
