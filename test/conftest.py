@@ -36,3 +36,15 @@ def graph():
     g = Graph()
     yield g
     g.close()
+
+
+#: ``CQ2L_TEST_LOG=FILE``: each test's id is appended to FILE as it starts (unbuffered), so a
+#: process that dies in native code (a segmentation fault prints no test name) leaves the
+#: name of the test it died in as FILE's last line.
+_TEST_LOG = os.environ.get("CQ2L_TEST_LOG")
+_test_log_fd = os.open(_TEST_LOG, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644) if _TEST_LOG else None
+
+
+def pytest_runtest_logstart(nodeid, location):
+    if _test_log_fd is not None:
+        os.write(_test_log_fd, f"{os.getpid()} start {nodeid}\n".encode())
