@@ -1,4 +1,4 @@
-"""Test isolation: a ROS domain of this test process's own, discovery on localhost only; one BLAS thread.
+"""Test isolation: a ROS domain of this test process's own, DDS over loopback UDP only; one BLAS thread.
 
 Set before rclpy is imported anywhere, so every node of every test in this process (and the
 processes it starts) shares one domain that no other test process uses.
@@ -7,9 +7,20 @@ processes it starts) shares one domain that no other test process uses.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# DDS over UDP on the loopback interface, without Fast DDS's shared-memory transport (the
+# default within one host, and what ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST always adds).
+# Tests SIGKILL and SIGSTOP node processes on purpose. A killed participant leaves its
+# shared-memory port segments in /dev/shm, half-written if it died mid-send, and the next
+# participant of the domain to reopen that port id reads them from a native thread (a known
+# segmentation fault of Fast DDS, with no Python stack); on a loaded machine live ports can
+# also miss Fast DDS's health check and be removed while in use. UDP shares no state between
+# processes. The range is SUBNET so that the rmw takes its transports from the profile, which
+# keeps every packet on 127.0.0.1. Test processes only: users' nodes keep the defaults.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(__file__).resolve().parent / "data" / "fastdds_loopback_udp.xml")
 
 # One BLAS/OpenMP thread per test process (and the processes it starts), as every entry point
 # of the package sets: the suite's small matrices gain nothing from more, and a test run beside
