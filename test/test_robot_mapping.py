@@ -11,7 +11,17 @@ import yaml
 import cq2l_ros.robot.mapping as mapping_module
 from cq2l_ros.robot.mapping import MappingError, RobotMapping, SkipMessage, fill_message, new_message, stamp_ns
 
-EXAMPLE = yaml.safe_load(mapping_module.__doc__.split("::")[1].split("\nKeys")[0])
+
+def docstring_example(doc: str, index: int = 0) -> dict:
+    """The ``index``-th literal block (the indented lines after a ``::``) of ``doc``, as YAML."""
+    block = doc.split("::")[index + 1].split("\n")
+    lines = block[1:]
+    end = next((i for i, line in enumerate(lines) if line and not line.startswith(" ")), len(lines))
+    return yaml.safe_load("\n".join(lines[:end]))
+
+
+EXAMPLE = docstring_example(mapping_module.__doc__)
+RIG_EXAMPLE = docstring_example(mapping_module.__doc__, 1)
 
 MULTI = {
     "observation": {
@@ -55,6 +65,13 @@ def test_docstring_example_is_a_valid_mapping():
     assert (mapping.sync.slop, mapping.sync.queue_size, mapping.max_age) == (0.02, 10, 0.1)
     assert mapping.command_fields(1) == {"data": 1.0} and mapping.safe_fields() == {"data": 0.0}
     assert mapping.episode.topic == "episode" and mapping.sync_on_headers
+
+
+def test_docstring_example_of_a_driver_with_its_own_reward_and_episode_topics_is_a_valid_mapping():
+    mapping = RobotMapping.from_dict(RIG_EXAMPLE)
+    assert (mapping.obs_dim, mapping.n_actions) == (4, 2)
+    assert mapping.command_fields(0) == {"data": -10.0}
+    assert mapping.episode.topic == "/rig/finished"
 
 
 def test_every_supported_type_maps_to_the_observation():
