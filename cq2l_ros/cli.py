@@ -687,16 +687,37 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise CliError(str(err)) from None
     if noise is not None and checkpoint.architecture.get("kind") != "quantum":
         raise CliError(f"--noise needs a quantum model; {args.checkpoint} holds a {checkpoint.architecture.get('kind')!r} one")
+    circuits = _q_backend(args, checkpoint, noise)
     try:
-        result = evaluate_policy(policy_actor(policy, args.shots, noise, args.seed), env_id, args.episodes, args.seed, args.split)
+        result = evaluate_policy(policy_actor(policy, args.shots, noise, args.seed, circuits), env_id, args.episodes,
+                                 args.seed, args.split)
     except ValueError as err:  # episode count or seed outside the protocol's bounds
         raise CliError(str(err)) from None
     data = {"env_id": env_id, "split": args.split, "seed": args.seed, "episodes": args.episodes,
             "mean_return": result.mean, "std_return": result.std, "returns": result.returns}
     data.update(shots=args.shots, noise=noise.as_dict() if noise is not None else None)
+    if circuits is not None:
+        data.update(backend=str(circuits.spec), transpile=circuits.reports)
     _emit(args, data, f"{env_id}: mean return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} "
           f"{args.split} episodes (seed {args.seed})")
     return 0
+
+
+def _q_backend(args: argparse.Namespace, checkpoint: Checkpoint, noise: Any):
+    """The Qiskit primitive ``--backend`` names (None for the package's statevector)."""
+    from cq2l_ros.export.device import DeviceError
+    from cq2l_ros.export.primitives import PrimitiveQValues, parse_backend
+
+    try:
+        spec = parse_backend(args.backend)
+        if spec is None:
+            return None
+        if noise is not None:
+            raise CliError(f"--noise is the package's density-matrix model; --backend {args.backend} brings its own "
+                           "(a device's calibration, or none for aer)")
+        return PrimitiveQValues(checkpoint, spec, args.shots, args.seed)
+    except DeviceError as err:
+        raise CliError(str(err)) from None
 
 
 def _member_checkpoint(path_text: str) -> Checkpoint:
@@ -753,14 +774,29 @@ def cmd_export(args: argparse.Namespace) -> int:
     from cq2l_ros.checkpoint import Checkpoint, CheckpointError
     from cq2l_ros.export.qasm import ExportError, export_qasm
 
+    obs = None if args.obs is None else _parse_obs(args.obs)
+    reports: dict[str, Any] = {}
     try:
         checkpoint = Checkpoint.load(args.checkpoint)
-        written = export_qasm(checkpoint, args.qasm, None if args.obs is None else _parse_obs(args.obs))
+        if args.backend is None:
+            written = export_qasm(checkpoint, args.qasm, obs)
+        else:
+            from cq2l_ros.export.device import export_device
+
+            written, reports = export_device(checkpoint, args.qasm, args.backend, obs, args.transpile_seed,
+                                             args.optimization_level, args.target_se)
     except (CheckpointError, ExportError) as err:
         raise CliError(str(err)) from None
     except OSError as err:
         raise CliError(f"{args.qasm}: cannot write: {err.strerror or err}") from None
-    _emit(args, {"written": [str(p) for p in written]}, "wrote " + ", ".join(str(p) for p in written))
+    lines = ["wrote " + ", ".join(str(p) for p in written)]
+    lines += [f"{name} on {r['backend']}: depth {r['logical_depth']} -> {r['depth']}, two-qubit gates "
+              f"{r['logical_two_qubit_gates']} -> {r['two_qubit_gates']}, estimated fidelity {r['estimated_fidelity']:.3f}"
+              for name, r in reports.items()]
+    data: dict[str, Any] = {"written": [str(p) for p in written]}
+    if reports:
+        data["transpile"] = reports
+    _emit(args, data, "\n".join(lines))
     return 0
 
 
@@ -838,6 +874,15 @@ def _add_interchange_parsers(sub: Any) -> None:
     p.add_argument("checkpoint", help="checkpoint JSON file (a quantum model)")
     p.add_argument("--qasm", required=True, metavar="FILE", help="program file to write (e.g. policy.qasm)")
     p.add_argument("--obs", help="bind one observation instead of inputs: comma-separated values")
+    p.add_argument("--backend", metavar="NAME", help="transpile for this device (its ISA and coupling map, Qiskit's "
+                   "preset pass manager) and add its report, shots and parameter table to the sidecar: fake_sherbrooke "
+                   "and the other fake backends of qiskit-ibm-runtime (offline), or any BackendV2 as "
+                   "package.module:attribute (default: the logical circuits)")
+    p.add_argument("--optimization-level", type=int, choices=[0, 1, 2, 3], default=2,
+                   help="preset pass manager level with --backend (default 2)")
+    p.add_argument("--transpile-seed", type=int, default=0, help="seed of layout and routing with --backend (default 0)")
+    p.add_argument("--target-se", type=float, default=0.01, help="with --backend: the sidecar's shots per circuit give "
+                   "each network's Q-values this standard error (default 0.01)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export)
 
@@ -1009,6 +1054,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "each gate), readout (bit-flip probability), e.g. depol1=0.001,depol2=0.01,damping=0.001,readout=0.02, "
                    "or a JSON/YAML file of them; depol1/depol2 are depolarizing parameters as in Qiskit Aer's "
                    "depolarizing_error (default: none)")
+    p.add_argument("--backend", default="statevector", help="what runs the circuits: statevector (the package's own "
+                   "simulation, default), qiskit:NAME (Qiskit Aer's EstimatorV2; --shots N is its precision 1/sqrt(N)) or "
+                   "qiskit-sampler:NAME (SamplerV2, N shots read out), NAME aer (noiseless) or a device whose calibration "
+                   "gives the noise and whose coupling map the circuits are routed to: fake_sherbrooke and the other fake "
+                   "backends of qiskit-ibm-runtime, or any BackendV2 as package.module:attribute")
     p.add_argument("--seed", type=int, default=0, help="run seed whose episodes to play (default 0)")
     p.add_argument("--split", choices=["validation", "test"], default="validation",
                    help="which episodes: validation (may guide any choice) or test (for reported figures only, "

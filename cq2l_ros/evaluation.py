@@ -7,7 +7,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -16,6 +16,12 @@ from cq2l_ros import protocol
 if TYPE_CHECKING:
     from cq2l_ros.checkpoint import GreedyPolicy
     from cq2l_ros.quantum.density import NoiseModel
+
+class QValueSource(Protocol):
+    """Anything that answers the Q-values ``(A,)`` of one observation ``(D,)``."""
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray: ...
+
 
 #: First word of the seed of the measurement sampler of ``policy_actor`` (its own stream).
 SHOT_STREAM = 0x5407
@@ -76,14 +82,17 @@ def evaluate_policy(
 
 
 def policy_actor(policy: GreedyPolicy, shots: int = 0, noise: NoiseModel | None = None,
-                 seed: int = 0) -> Callable[[np.ndarray], int]:
+                 seed: int = 0, circuits: QValueSource | None = None) -> Callable[[np.ndarray], int]:
     """The greedy action of ``policy`` for one observation.
 
     With ``shots`` > 0 each decision reads every circuit out from that many measurements, and
     with a ``noise`` model each circuit runs under that noise (``quantum.density``): a QPU's
     answers. The measurements are drawn from a generator seeded by ``seed``. With neither,
-    this is ``policy.act``, the exact path.
+    this is ``policy.act``, the exact path. ``circuits`` serves the Q-values instead (e.g. a
+    Qiskit primitive, ``export.primitives.PrimitiveQValues``, which has its own shots and noise).
     """
+    if circuits is not None:
+        return lambda obs: int(np.argmax(circuits.q_values(obs)))
     if shots <= 0 and (noise is None or noise.is_ideal):
         return lambda obs: int(policy.act(obs))
     rng = np.random.default_rng([SHOT_STREAM, seed])
