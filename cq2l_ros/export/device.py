@@ -100,7 +100,11 @@ def resolve_backend(name: str) -> Any:
     except (ImportError, AttributeError) as err:
         raise DeviceError(f"backend {name!r}: cannot import it ({err})") from None
     if not isinstance(obj, backend_v2) and callable(obj):
-        obj = obj()
+        try:
+            obj = obj()
+        except Exception as err:  # a factory that needs arguments, or fails: say which
+            raise DeviceError(f"backend {name!r}: calling it with no arguments failed ({type(err).__name__}: "
+                              f"{err}); name a BackendV2 or a factory of one") from None
     if not isinstance(obj, backend_v2):
         raise DeviceError(f"backend {name!r} is a {type(obj).__name__}, not a qiskit BackendV2")
     return obj

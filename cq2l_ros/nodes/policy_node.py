@@ -51,6 +51,7 @@ from std_msgs.msg import Float32MultiArray, Int32, String
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
 from cq2l_ros.data.codec import CodecError, VectorParser, serialize_int32_cdr, serialize_vector_cdr
+from cq2l_ros.export.primitives import PrimitiveQValues, parse_backend
 from cq2l_ros.nodes.common import (
     ACTION_TOPIC,
     ANSWER_QOS,
@@ -141,6 +142,11 @@ class PolicyNode(Node):
         Param("noise", "", "noise model of the circuits, as `cq2l evaluate --noise` (e.g. depol1=0.001,"
               "depol2=0.01,damping=0.001,readout=0.02, or a JSON/YAML file; '' = none)", live=True,
               attribute="noise", convert=_noise_model),
+        Param("backend", "statevector", "what runs the circuits, as `cq2l evaluate --backend`: statevector (the "
+              "package's own simulation), qiskit:NAME (Aer's EstimatorV2) or qiskit-sampler:NAME (SamplerV2), NAME aer "
+              "or a device such as fake_sherbrooke (its noise, routed circuits); a Qiskit backend reads the shots at "
+              "each model's install and brings its own noise (the noise parameter is not used)",
+              attribute="backend", convert=parse_backend),
         Param("publish_q_values", True, "also publish q_values for each answer", live=True,
               attribute="publish_q_values"),
         Param("seed", 0, "seed of the finite-shot sampler"),
@@ -259,6 +265,11 @@ class PolicyNode(Node):
         if mapping is not None and (policy.obs_dim, policy.n_actions) != (mapping.obs_dim, mapping.n_actions):
             raise CheckpointError(f"{source}: the model takes {policy.obs_dim} inputs and {policy.n_actions} actions, "
                                   f"the mapping {mapping.path} gives {mapping.obs_dim} and {mapping.n_actions}")
+        if self.backend is not None and mapping is not None:
+            raise CheckpointError(f"{source}: a Qiskit backend serves the observation/action interface only, "
+                                  "not a mapping")
+        #: Q-values through a Qiskit primitive (None: the policy's own statevector path).
+        self.circuits = None if self.backend is None else PrimitiveQValues(checkpoint, self.backend, self.shots)
         self.member_values = MemberValues(policy)  # cheap; a mapped answer reads each network
         self.policy = policy  # one assignment: the next observation sees the whole new model
         self.models_loaded += 1
@@ -325,8 +336,8 @@ class PolicyNode(Node):
         obs = self.parse_observation(raw)
         if obs is None:
             return
-        policy = self.policy
-        q = policy.q_values(obs, self.shots, self.rng, self.noise)
+        policy, circuits = self.policy, self.circuits
+        q = policy.q_values(obs, self.shots, self.rng, self.noise) if circuits is None else circuits.q_values(obs)
         if not all(-FLOAT32_MAX <= v <= FLOAT32_MAX for v in q.tolist()):  # NaN fails both
             self.nonfinite_q += 1
             self.get_logger().warning(f"observation not answered: Q-values {q.tolist()} are not finite in float32 "
