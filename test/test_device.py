@@ -9,6 +9,7 @@ import math
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -285,3 +286,54 @@ def test_policy_node_serves_through_a_qiskit_backend(graph, tmp_path):
     assert graph.spin_until(lambda: len(answers) == 1)
     exact = GreedyPolicy(Checkpoint.load(ckpt)).q_values(np.array(obs, np.float32).astype(float))
     np.testing.assert_allclose(answers[0], exact, rtol=1e-5, atol=1e-6)
+
+
+def test_restricted_backend_gives_the_full_devices_noise():
+    """The device noise on a circuit's own qubits equals Aer's model of the whole device."""
+    from qiskit_aer import AerSimulator
+    from qiskit_aer.primitives import EstimatorV2
+
+    backend = device.resolve_backend("fake_manila")
+    qf = random_qfunction("CartPole-v0", "linear", seed=9)
+    routed = device.transpile(device.logical_circuit(qf).remove_final_measurements(inplace=False), backend)
+    obs = np.random.default_rng(0).normal(0, 1, (3, 4))
+    full = EstimatorV2.from_backend(AerSimulator.from_backend(backend, method="density_matrix"))
+    ops = device.physical_observables(qf.circuit.observables, 4, routed)
+    values = device.parameter_array(routed, qf, obs)[:, None, :]
+    want = full.run([(routed, ops, values)]).result()[0].data.evs
+    compact, physical = device.compact(routed)
+    sim = AerSimulator.from_backend(device.restricted_backend(backend, physical), method="density_matrix")
+    final = routed.layout.final_index_layout(filter_ancillas=True)
+    position = {p: i for i, p in enumerate(physical)}
+    small = device.logical_observables([[position[final[q]] for q in o] for o in qf.circuit.observables], len(physical))
+    got = EstimatorV2.from_backend(sim).run([(compact, small, values)]).result()[0].data.evs
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    noiseless = np.array([Statevector(compact.assign_parameters(v[0])).expectation_value(o).real
+                          for v in values for o in small]).reshape(3, 2)
+    assert np.abs(got - noiseless).max() > 1e-3  # the noise is there
+
+
+def test_calibration_rates_are_the_devices_medians():
+    backend = device.resolve_backend("fake_manila")
+    rates = device.calibration_rates(backend, [0, 1, 2])
+    target = backend.target
+    sx = np.median([target["sx"][(q,)].error for q in (0, 1, 2)])
+    cx = np.median([p.error for k, p in target["cx"].items() if set(k) <= {0, 1, 2}])
+    assert rates["depol1"] == pytest.approx(2 * sx) and rates["depol2"] == pytest.approx(4 / 3 * cx)
+    assert rates["readout"] == pytest.approx(np.median([target["measure"][(q,)].error for q in (0, 1, 2)]))
+    t1 = np.median([target.qubit_properties[q].t1 for q in (0, 1, 2)])
+    assert rates["damping"] == pytest.approx(1 - np.exp(-target["sx"][(0,)].duration / t1), rel=0.5)
+    from cq2l_ros.quantum.density import NoiseModel
+
+    NoiseModel(**rates)  # a valid model of the package
+
+
+def test_agreement_study_runs_and_its_ideal_variant_is_the_statevector():
+    from cq2l_ros.export.agreement import measure
+
+    result = measure(str(Path(__file__).parent / "data" / "checkpoint_v1_cartpole_cq2l.json"), "fake_manila", count=5)
+    rows = result["variants"]
+    assert rows["aer_ideal"]["mean_abs_dq_to_aer_device"] == pytest.approx(
+        rows["statevector"]["mean_abs_dq_to_aer_device"], abs=1e-9)
+    assert rows["aer_ideal"]["greedy_agreement_with_exact"] == 1.0
+    assert rows["aer_device"]["mean_abs_dq_to_aer_device"] == 0.0 and result["noise_shift_mean_abs_dq"] > 0

@@ -368,3 +368,35 @@ def export_device(checkpoint: Checkpoint, path: str | os.PathLike, backend_name:
     }
     written.append(write_atomic(sidecar_path(path), json.dumps(side, indent=2) + "\n"))
     return written, reports
+
+
+def calibration_rates(backend: Any, physical: list[int] | None = None) -> dict[str, float]:
+    """The package's noise model (``quantum.density.NoiseModel`` rates) nearest to ``backend``'s
+    calibration on the qubits ``physical`` (all if None), medians over them: ``depol1`` and
+    ``depol2`` give the one-qubit (``sx``) and two-qubit gates' average error as depolarizing
+    parameters (``d / (d - 1) * error``), ``damping`` is ``1 - exp(-t_sx / T1)``, ``readout``
+    the measurement error. What it cannot hold: per-qubit rates, T2 dephasing, gate times
+    (the same damping after every gate), virtual noiseless ``rz``, asymmetric readout.
+    """
+    target = backend.target
+    qubits = list(range(backend.num_qubits)) if physical is None else list(physical)
+    chosen = set(qubits)
+
+    def errors(name: str) -> list[float]:
+        if name not in target.operation_names:
+            return []
+        return [p.error for key, p in target[name].items()
+                if key is not None and p is not None and p.error is not None and set(key) <= chosen]
+
+    two_qubit = next((g for g in ("ecr", "cz", "cx") if errors(g)), None)
+    sx = [p for key, p in target["sx"].items() if key and key[0] in chosen and p is not None] \
+        if "sx" in target.operation_names else []
+    t1 = [target.qubit_properties[q].t1 for q in qubits
+          if target.qubit_properties is not None and target.qubit_properties[q].t1]
+    gate_time = float(np.median([p.duration for p in sx if p.duration])) if sx else 0.0
+    return {
+        "depol1": min(1.0, 2.0 * float(np.median(errors("sx")))) if errors("sx") else 0.0,
+        "depol2": min(1.0, 4.0 / 3.0 * float(np.median(errors(two_qubit)))) if two_qubit else 0.0,
+        "damping": float(1.0 - np.exp(-gate_time / np.median(t1))) if t1 and gate_time else 0.0,
+        "readout": float(np.median(errors("measure"))) if errors("measure") else 0.0,
+    }
