@@ -12,7 +12,6 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 import tracemalloc
 from contextlib import contextmanager
@@ -22,6 +21,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from test_robot_mapping import docstring_block
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError
 from cq2l_ros.quantum.density import NoiseError, parse_noise
@@ -40,7 +40,7 @@ PROPERTY = settings(max_examples=150, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 TASK_TEXT = (ROOT / "config" / "task_example.yaml").read_text()
-MAPPING_TEXT = textwrap.dedent(mapping_module.__doc__.split("::")[1].split("\nKeys")[0]).strip() + "\n"
+MAPPING_TEXT = docstring_block(mapping_module.__doc__)
 NOISE_TEXT = "depol1: 0.001\ndepol2: 0.01\n"
 
 #: Each public loader, the error type it raises and a valid file of its kind.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import textwrap
 
 import numpy as np
 import pytest
@@ -12,12 +13,16 @@ import cq2l_ros.robot.mapping as mapping_module
 from cq2l_ros.robot.mapping import MappingError, RobotMapping, SkipMessage, fill_message, new_message, stamp_ns
 
 
-def docstring_example(doc: str, index: int = 0) -> dict:
-    """The ``index``-th literal block (the indented lines after a ``::``) of ``doc``, as YAML."""
-    block = doc.split("::")[index + 1].split("\n")
-    lines = block[1:]
+def docstring_block(doc: str, index: int = 0) -> str:
+    """The ``index``-th literal block of ``doc`` (the indented lines after a ``::``), dedented."""
+    lines = doc.split("::")[index + 1].split("\n")[1:]
     end = next((i for i, line in enumerate(lines) if line and not line.startswith(" ")), len(lines))
-    return yaml.safe_load("\n".join(lines[:end]))
+    return textwrap.dedent("\n".join(lines[:end])).strip() + "\n"
+
+
+def docstring_example(doc: str, index: int = 0) -> dict:
+    """The ``index``-th literal block of ``doc``, as YAML."""
+    return yaml.safe_load(docstring_block(doc, index))
 
 
 EXAMPLE = docstring_example(mapping_module.__doc__)
