@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cq2l_ros.envs import DEFAULT_ENV, ENVS
+from cq2l_ros.errors import Cq2lError
 from cq2l_ros.protocol import HOLDOUT_FRACTION
 from cq2l_ros.task import preset
 
@@ -24,8 +25,8 @@ if TYPE_CHECKING:
 EXIT_BAD_INPUT = 2
 
 
-class CliError(Exception):
-    """Bad input: reported as one line, exit code 2."""
+#: The CLI's name for the package's user errors (``errors.Cq2lError``): one line, exit code 2.
+CliError = Cq2lError
 
 
 class Progress:
@@ -421,6 +422,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                                + (f"with --holdout {held_before}" if held_before is not None else "with --select none")
                                + ", not " + (f"--holdout {held_now}" if held_now is not None else "--select none"))
             learner, changes = Learner.resume(checkpoint, {**learner_overrides(args), "schedule_steps": args.steps})
+        except Cq2lError:
+            raise
         except (CheckpointError, ValueError) as err:
             raise CliError(f"cannot resume: {err}") from None
         trained, wanted = learner.config.task_spec(), args.resolved_task
@@ -1115,7 +1118,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_warmup(args: argparse.Namespace) -> int:
     """Fill numba's cache with the compiled kernels; print what each step took."""
-    from cq2l_ros.quantum.backend import selected_backend, warmup
+    from cq2l_ros.app.warmup import warmup
+    from cq2l_ros.quantum.backend import selected_backend
 
     times = warmup()
     if not times:

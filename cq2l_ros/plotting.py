@@ -232,14 +232,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    """`cq2l plot RUN_DIR`: write the run's curve figure; a ``CliError`` (exit 2) for a bad
+    """`cq2l plot RUN_DIR`: write the run's curve figure; a ``Cq2lError`` (exit 2) for a bad
     folder or a missing matplotlib.
     """
-    from cq2l_ros.cli import CliError
+    from cq2l_ros.errors import Cq2lError
 
     try:
         path = plot_run_dir(args.run_dir, args.out)
     except PlotError as err:
-        raise CliError(str(err)) from None
+        raise Cq2lError(str(err)) from None
     print(f"wrote {path}")
     return 0

@@ -126,14 +126,15 @@ def test_members_of_other_shapes_are_refused():
 
 
 def test_warmup_compiles_what_a_run_and_a_sweep_use(monkeypatch):
+    from cq2l_ros.app.warmup import warmup
     from cq2l_ros.quantum import backend
 
     monkeypatch.setenv("CQ2L_BACKEND", "numpy")
-    assert backend.warmup() == {}
+    assert warmup() == {}
     if not backend.numba_available():
         pytest.skip("numba not installed")
     monkeypatch.setenv("CQ2L_BACKEND", "numba")
-    steps = backend.warmup()
+    steps = warmup()
     assert {"update (double Q)", "update (target network)", "act", "serve", "stacked update"} <= set(steps)
     k = backend.kernels()
     for kernel in (k.q_update_forward, k.q_backward, k.double_q_loss, k.forward, k.backward, k.serve, k.stacked_update):

@@ -1,7 +1,7 @@
 """``cq2l robot-transitions``: a robot's logged topics (any ``ros2 bag record`` bag) as a transitions bag.
 
 ``add_parser(sub)`` registers the subcommand on the ``cq2l`` subparsers; ``cmd_robot_transitions``
-runs it (bad input is the ``cq2l`` command's one-line ``CliError``, exit code 2).
+runs it (bad input is the package's one-line ``errors.Cq2lError``, exit code 2).
 """
 
 from __future__ import annotations
@@ -41,32 +41,32 @@ def robot_bag_metadata(mapping: Any, summary: Any, transitions: Any, source_bag:
 
 def cmd_robot_transitions(args: argparse.Namespace) -> int:
     """`cq2l robot-transitions`: build transitions from a robot bag through a mapping and write them as a bag."""
-    from cq2l_ros.cli import CliError
     from cq2l_ros.data.bags import BagError, write_bag
+    from cq2l_ros.errors import Cq2lError
     from cq2l_ros.robot.mapping import MappingError, RobotMapping
     from cq2l_ros.robot.transitions import read_robot_bag
     from cq2l_ros.task import TaskError, resolve_task
 
     out = Path(args.out)
     if args.rows_per_message < 1:
-        raise CliError("--rows-per-message must be >= 1")
+        raise Cq2lError("--rows-per-message must be >= 1")
     if out.exists():
-        raise CliError(f"{out} exists already; choose another -o/--out")
+        raise Cq2lError(f"{out} exists already; choose another -o/--out")
     try:
         mapping = RobotMapping.from_yaml(args.mapping)
         task = resolve_task(args.task, args.env, mapping.obs_dim, mapping.n_actions, source=str(args.task or "task"))
         if (task.obs_dim, task.n_actions) != (mapping.obs_dim, mapping.n_actions):
-            raise CliError(f"the task has obs_dim {task.obs_dim} and {task.n_actions} actions, the mapping "
+            raise Cq2lError(f"the task has obs_dim {task.obs_dim} and {task.n_actions} actions, the mapping "
                            f"{mapping.obs_dim} and {mapping.n_actions}")
         transitions, summary = read_robot_bag(args.bag, mapping)
         if not len(transitions):
-            raise CliError(f"{args.bag}: no transitions: {summary.line()}")
+            raise Cq2lError(f"{args.bag}: no transitions: {summary.line()}")
         meta = robot_bag_metadata(mapping, summary, transitions, str(args.bag), task)
         if args.env:
             meta["env_id"] = args.env  # the robot is that gym task (e.g. the bridge's robot mode)
         write_bag(out, transitions, args.storage, meta, args.rows_per_message, summary.times_ns)
     except (MappingError, BagError, TaskError) as err:
-        raise CliError(str(err)) from None
+        raise Cq2lError(str(err)) from None
     data = {"bag": str(out), "transitions": len(transitions), **summary.to_dict()}
     if getattr(args, "json", False):
         print(json.dumps(data, indent=2, default=str))
