@@ -21,8 +21,11 @@ $(STAMP): requirements.txt setup.py
 demo: $(STAMP)
 	$(BIN)/cq2l demo
 
+# Style, the layers (import contracts in pyproject.toml) and the core's types.
 lint: $(STAMP)
 	$(BIN)/ruff check cq2l_ros test benchmarks scripts launch setup.py
+	$(BIN)/lint-imports
+	$(BIN)/mypy
 
 # The core again as a user on another machine runs it: the numpy path (CQ2L_BACKEND=numpy)
 # and the compiled kernels built from an empty numba cache (the tests that force them); about

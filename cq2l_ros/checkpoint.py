@@ -228,8 +228,8 @@ class Checkpoint:
         """Parse and validate; ``CheckpointError`` saying what is wrong and where."""
         if len(text) > MAX_BYTES:
             raise CheckpointError(f"{source}: larger than {MAX_BYTES} bytes, the limit for the largest model")
-        brackets = ("[", "{") if isinstance(text, str) else (b"[", b"{")
-        if sum(text.count(b) for b in brackets) > MAX_CONTAINERS:  # counted before parsing anything
+        containers = text.count("[") + text.count("{") if isinstance(text, str) else text.count(b"[") + text.count(b"{")
+        if containers > MAX_CONTAINERS:  # counted before parsing anything
             raise CheckpointError(f"{source}: more than {MAX_CONTAINERS} JSON arrays or objects")
         try:
             obj = json.loads(text, parse_constant=_reject_constant)
@@ -320,7 +320,7 @@ def implied_task(arch: dict[str, Any], metadata: dict[str, Any]) -> TaskSpec | N
     (``None`` if it implies none, e.g. more actions than derived observables can give).
     """
     kind = arch.get("kind")
-    obs_dim = arch.get("obs_dim", arch.get("n_qubits"))
+    obs_dim: Any = arch.get("obs_dim", arch.get("n_qubits"))  # unchecked JSON: a TypeError below is no task
     n_actions = arch.get("n_actions", len(arch.get("observables") or []))
     scale = arch.get("input_scale")
     env_id = metadata.get("env_id") if isinstance(metadata, dict) else None
@@ -330,8 +330,11 @@ def implied_task(arch: dict[str, Any], metadata: dict[str, Any]) -> TaskSpec | N
                     "n_layers": arch["n_layers"], "observables": arch["observables"],
                     "encoding": arch.get("encoding", "linear")}
         else:
-            fits = env_id in ENVS and (ENVS[env_id].obs_dim, ENVS[env_id].n_actions) == (obs_dim, n_actions)
-            base = preset(env_id).to_dict() if fits else task_for(obs_dim, n_actions).to_dict()
+            if isinstance(env_id, str) and env_id in ENVS \
+                    and (ENVS[env_id].obs_dim, ENVS[env_id].n_actions) == (obs_dim, n_actions):
+                base = preset(env_id).to_dict()
+            else:
+                base = task_for(obs_dim, n_actions).to_dict()
             if kind == "single_qubit":
                 base["n_layers"] = arch["n_layers"]
         name = env_id if isinstance(env_id, str) and env_id else "task"
@@ -624,7 +627,8 @@ class GreedyPolicy:
         self.obs_dim = self.members[0].obs_dim
         self.n_actions = self.members[0].n_actions
         # Quantum members are served together (same values, fewer numpy calls per answer).
-        self._fused = QuantumEnsemble(self.members) if all(isinstance(m, QuantumQ) for m in self.members) else None
+        quantum = [m for m in self.members if isinstance(m, QuantumQ)]
+        self._fused = QuantumEnsemble(quantum) if len(quantum) == len(self.members) else None
 
     def q_values(self, obs: np.ndarray, shots: int = 0, rng: np.random.Generator | None = None,
                  noise: NoiseModel | None = None) -> np.ndarray:

@@ -376,8 +376,9 @@ class Learner:
         """
         net = next(iter(self.networks.values()))
         task = self.config.task_spec()
-        if getattr(net, "circuit", None) is not None and hasattr(net, "encoding"):  # a QuantumQ
-            task = task.with_circuit(net.circuit.n_layers, net.encoding)
+        circuit, encoding = getattr(net, "circuit", None), getattr(net, "encoding", None)
+        if circuit is not None and encoding is not None:  # a QuantumQ
+            task = task.with_circuit(circuit.n_layers, encoding)
         elif hasattr(net, "n_layers"):
             task = task.with_circuit(net.n_layers)
         scale = net.input_scale if net.input_scale is not None else np.ones(task.obs_dim)
@@ -417,10 +418,11 @@ class Learner:
         for q in self.networks.values():
             if "lam" not in q.params:  # an MLP has no input scaling
                 continue
-            if getattr(q, "direct", True):
+            uploads = getattr(q, "uploads", None)
+            if getattr(q, "direct", True) or uploads is None:
                 q.params["lam"][...] = scale[None, :]
             else:  # inputs re-uploaded in groups: each rotation gets its input's factor
-                q.params["lam"][...] = np.where(q.uploads >= 0, scale[np.maximum(q.uploads, 0)], 1.0)
+                q.params["lam"][...] = np.where(uploads >= 0, scale[np.maximum(uploads, 0)], 1.0)
 
     def lr_scale(self) -> float:
         """The schedule's factor on every learning rate at the current update: 1 for constant

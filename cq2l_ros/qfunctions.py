@@ -291,7 +291,7 @@ class QuantumQ(QFunction):
                 d_obs = per_rotation.sum(axis=1)
             else:
                 d_obs = np.zeros((obs.shape[0], self.obs_dim + 1))
-                np.add.at(d_obs, (slice(None), self.uploads), per_rotation)
+                np.add.at(d_obs, (slice(None), self.uploads), per_rotation)  # type: ignore[arg-type]  # numpy's stubs
                 d_obs = d_obs[:, :-1]
             grads["obs"] = d_obs if self.input_scale is None else d_obs * self.input_scale
         return grads

@@ -333,6 +333,7 @@ def scan_bag(
 
     def flush() -> None:
         nonlocal chunks, n_values, first, rows
+        assert obs_dim is not None  # the first message set it
         values = np.frombuffer(b"".join(chunks), dtype="<f4" if little else ">f4")
         batch = values.astype(np.float64).reshape(-1, row_width(obs_dim))
         try:
@@ -379,7 +380,7 @@ def scan_bag(
         raise BagError(f"{path}: unreadable after {messages} messages (truncated or corrupt?): {err}") from None
     finally:
         reader.close()
-    if not messages:
+    if not messages or obs_dim is None:
         raise BagError(f"{path}: topic {TOPIC} holds no messages")
     return BagSummary(metadata, storage, obs_dim, messages, rows)
 

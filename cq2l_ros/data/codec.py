@@ -198,10 +198,11 @@ class VectorParser:
         self._header = b""
         self._length = -1
         self._parsed: tuple[list[tuple[str, int, int]], int] | None = None
+        self._dtype = np.dtype("<f4")
 
     def parse(self, raw: bytes) -> tuple[list[tuple[str, int, int]], int, np.ndarray]:
         """``(dims, data_offset, data)``; ``CodecError`` for undecodable bytes."""
-        if len(raw) == self._length and raw.startswith(self._header):
+        if self._parsed is not None and len(raw) == self._length and raw.startswith(self._header):
             dims, offset = self._parsed
             return dims, offset, np.frombuffer(raw, dtype=self._dtype, offset=len(self._header))
         dims, offset, data = parse_float32_multiarray_cdr(raw)

@@ -127,10 +127,10 @@ def load_minari(source: str | os.PathLike) -> Any:
                 raise MinariError(f"{source}: no local Minari dataset {dataset_id} in {_datasets_root()} "
                                   "(MINARI_DATASETS_PATH; `minari list local` lists them)")
             return MinariDataset(folder / "data")
-        folder = _data_folder(source)
-        if folder is None:
+        found = _data_folder(source)
+        if found is None:
             raise MinariError(f"{source}: not a Minari dataset folder (no data/metadata.json)")
-        return MinariDataset(folder)
+        return MinariDataset(found)
     except MinariError:
         raise
     except Exception as err:  # minari raises FileNotFoundError, ValueError, KeyError, OSError ...

@@ -60,6 +60,7 @@ def raised_by_interrupt(err: BaseException) -> bool:
     interrupt it is.
     """
     seen = 0
-    while isinstance(err, SystemError) and seen < 100:
-        err, seen = err.__cause__, seen + 1
-    return seen > 0 and isinstance(err, KeyboardInterrupt)
+    link: BaseException | None = err
+    while isinstance(link, SystemError) and seen < 100:
+        link, seen = link.__cause__, seen + 1
+    return seen > 0 and isinstance(link, KeyboardInterrupt)

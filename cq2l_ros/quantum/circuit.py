@@ -20,6 +20,7 @@ contracting it with the Kronecker structure of the layer unitary.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -154,6 +155,12 @@ class ReuploadingCircuit:
         self.backend = selected_backend(backend)
         self.kernels = kernels() if self.backend == "numba" else None
 
+    def _compiled(self) -> ModuleType:
+        """The compiled kernels, for the methods only the numba backend runs."""
+        if self.kernels is None:
+            raise RuntimeError(f"the {self.backend} backend has no compiled kernels")
+        return self.kernels
+
     @property
     def n_observables(self) -> int:
         """Number of measured observables (one per action)."""
@@ -161,7 +168,7 @@ class ReuploadingCircuit:
 
     def _layers(self, var_angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Factors, Kronecker products and the first state; memoised on the angles."""
-        if self._memo is not None and np.array_equal(var_angles, self._memo_angles):
+        if self._memo is not None and self._memo_angles is not None and np.array_equal(var_angles, self._memo_angles):
             return self._memo
         factors = rotation_unitaries(var_angles)  # (L+1, n, 2, 2)
         factors[1:-1] = HADAMARD @ factors[1:-1] @ HADAMARD
@@ -253,7 +260,7 @@ class ReuploadingCircuit:
         networks in one pass, row ``r`` with ``var_stack[net[r]]`` ``(K, L+1, n, 3)``; with
         ``keep`` a cache whose ``backward`` differentiates network 0 over the leading rows.
         """
-        k = self.kernels
+        k = self._compiled()
         enc = np.ascontiguousarray(enc_angles, dtype=float)
         expectations, gates, states = k.forward(var_stack, net, enc, self._cz, self._obs, enc.shape[0] if keep else 0)
         if not keep:
@@ -287,7 +294,7 @@ class ReuploadingCircuit:
         """
         if isinstance(cache, CompiledCache):
             d_exp = np.ascontiguousarray(d_expectations, dtype=float)
-            return self.kernels.backward(cache.var_angles, cache.gates, cache.states, self._cz, self._obs, d_exp)
+            return self._compiled().backward(cache.var_angles, cache.gates, cache.states, self._cz, self._obs, d_exp)
         n_layers, dim = self.n_layers, self.dim
         weights = d_expectations @ self._obs.T  # diagonal of the effective observable
         lam = weights * cache.final_state
@@ -314,9 +321,8 @@ class ReuploadingCircuit:
         """``E[c, q] = d/dU_q sum_kl (U_0 x ... x U_{n-1})_kl C_kl`` for every layer c."""
         count, n = couplings.shape[0], self.n_qubits
         # Interleave row and column bits so that qubit q owns one axis of size 4.
-        tensor = couplings.reshape((count,) + (2,) * (2 * n))
         order = [0] + [1 + q for pair in zip(range(n), range(n, 2 * n)) for q in pair]
-        tensor = tensor.transpose(order).reshape(count, 4**n)
+        tensor = couplings.reshape((count,) + (2,) * (2 * n)).transpose(order).reshape(count, 4**n)
         vectors = rotations.reshape(count, n, 4)
         # suffixes[q] = kron(u_q, ..., u_{n-1}); the left part is contracted as we go.
         suffixes = [np.ones((count, 1), dtype=complex)] * (n + 1)

@@ -90,7 +90,12 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     obj = dict(pairs)
     if len(obj) != len(pairs):
         seen: set[str] = set()
-        twice = next(key for key, _ in pairs if key in seen or seen.add(key))
+        twice = ""
+        for key, _ in pairs:  # the first key given a second time
+            if key in seen:
+                twice = key
+                break
+            seen.add(key)
         raise ValueError(f"the key {shorten(repr(twice), 60)} is given twice in one object")
     return obj
 
@@ -112,7 +117,7 @@ def parse_noise(spec: str) -> NoiseModel:
                              f"({reason})") from None
         if path.suffix.lower() == ".json":
             try:
-                values = json.loads(text, object_pairs_hook=_unique_keys)
+                values: Any = json.loads(text, object_pairs_hook=_unique_keys)
             except (ValueError, RecursionError) as err:
                 reason = "nested too deeply" if isinstance(err, RecursionError) else shorten(str(err))
                 raise NoiseError(f"{path}: not valid JSON: {reason}") from None
@@ -124,16 +129,16 @@ def parse_noise(spec: str) -> NoiseModel:
             except InputFileError as err:
                 raise NoiseError(str(err)) from None
         return NoiseModel.from_dict(values, str(path))
-    values: dict[str, Any] = {}
+    rates: dict[str, Any] = {}
     for item in spec.split(","):
         key, sep, value = item.partition("=")
         try:
-            values[key.strip()] = float(value)
+            rates[key.strip()] = float(value)
         except ValueError:
             raise NoiseError(f"noise: {shorten(repr(item), 60)} is not rate=number") from None
         if not sep:
             raise NoiseError(f"noise: {shorten(repr(item), 60)} is not rate=number")
-    return NoiseModel.from_dict(values, "noise")
+    return NoiseModel.from_dict(rates, "noise")
 
 
 # ---- superoperators: S[(i, j), (a, b)] maps rho[a, b] to rho'[i, j] ----------------------------
@@ -148,7 +153,7 @@ def unitary_superop(unitary: np.ndarray) -> np.ndarray:
 
 def kraus_superop(operators: list[np.ndarray]) -> np.ndarray:
     """``rho -> sum_k K rho K^dagger``."""
-    return sum(unitary_superop(k) for k in operators)
+    return np.sum([unitary_superop(k) for k in operators], axis=0)
 
 
 def depolarizing_superop(param: float, n_qubits: int) -> np.ndarray:
@@ -225,7 +230,8 @@ class NoisyCircuit:
 
     def _variational(self, var_angles: np.ndarray) -> np.ndarray:
         """Fused RX, RY, RZ (each with its noise) per layer and qubit, ``(L+1, n, 4, 4)``."""
-        if self._memo_var is not None and np.array_equal(var_angles, self._memo_angles):
+        if self._memo_var is not None and self._memo_angles is not None \
+                and np.array_equal(var_angles, self._memo_angles):
             return self._memo_var
         a, b, c = var_angles[..., 0], var_angles[..., 1], var_angles[..., 2]
         fused = self._gate(rz(c)) @ self._gate(ry(b)) @ self._gate(rx(a))

@@ -45,12 +45,13 @@ from __future__ import annotations
 
 import math
 import os
+from typing import Any
 
 import numba as nb
 import numpy as np
 
 # A source file on disk is where numba keeps its cache (not inside a zipped install).
-_JIT = {"cache": os.path.isfile(__file__), "nogil": True, "error_model": "numpy"}
+_JIT: dict[str, Any] = {"cache": os.path.isfile(__file__), "nogil": True, "error_model": "numpy"}
 
 
 @nb.njit(**_JIT)
