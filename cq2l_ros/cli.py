@@ -9,16 +9,17 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cq2l_ros.app.progress import Progress
 from cq2l_ros.envs import DEFAULT_ENV, ENVS
 from cq2l_ros.errors import Cq2lError
 from cq2l_ros.protocol import HOLDOUT_FRACTION
 from cq2l_ros.task import preset
 
 if TYPE_CHECKING:
+    from cq2l_ros.app.train import DatasetRequest, TrainRequest
     from cq2l_ros.checkpoint import Checkpoint
     from cq2l_ros.learners import LearnerConfig
 
@@ -27,33 +28,6 @@ EXIT_BAD_INPUT = 2
 
 #: The CLI's name for the package's user errors (``errors.Cq2lError``): one line, exit code 2.
 CliError = Cq2lError
-
-
-class Progress:
-    """A progress line on stderr: rewritten in place on a terminal, every ~10% otherwise."""
-
-    def __init__(self, label: str, total: int, enabled: bool = True) -> None:
-        self.label, self.total, self.enabled = label, max(1, total), enabled
-        self.tty = sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self._last_decile = -1
-
-    def update(self, done: int, extra: str = "") -> None:
-        if not self.enabled:
-            return
-        frac = min(1.0, done / self.total)
-        elapsed = time.perf_counter() - self.start
-        eta = elapsed / frac - elapsed if frac > 0 else 0.0
-        bar = "#" * int(frac * 30)
-        line = f"{self.label} [{bar:<30}] {done}/{self.total} {elapsed:5.0f}s eta {eta:4.0f}s {extra}"
-        if self.tty:
-            sys.stderr.write("\r" + line[:160].ljust(160))
-            if done >= self.total:
-                sys.stderr.write("\n")
-        elif int(frac * 10) != self._last_decile or extra:
-            self._last_decile = int(frac * 10)
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
 
 
 def _emit(args: argparse.Namespace, data: dict[str, Any], text: str) -> None:
@@ -77,28 +51,23 @@ def _task_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-actions", type=int, help="number of actions of a bag that names no task (with --obs-dim)")
 
 
+def dataset_request(args: argparse.Namespace) -> DatasetRequest:
+    """The data the dataset flags name (``_add_dataset_args``; a command without one leaves it ``None``)."""
+    from cq2l_ros.app.train import DatasetRequest
+
+    return DatasetRequest(tuple(str(b) for b in getattr(args, "bags", ())), getattr(args, "env", None),
+                          getattr(args, "task", None), getattr(args, "obs_dim", None), getattr(args, "n_actions", None),
+                          getattr(args, "mapping", None), getattr(args, "episodes", None),
+                          getattr(args, "episode_range", None), getattr(args, "window", None))
+
+
 def task_from_args(args: argparse.Namespace, metadata: dict[str, Any] | None = None, source: str = "data"):
     """The task of ``--task``, ``--obs-dim``/``--n-actions`` or ``--env``, else of the data's
     ``metadata``; ``None`` when no flag names one and no metadata is given. ``CliError`` otherwise.
     """
-    from cq2l_ros.task import TaskError, resolve_task
+    from cq2l_ros.app.train import resolve_task
 
-    task_file = getattr(args, "task", None)
-    obs_dim, n_actions = getattr(args, "obs_dim", None), getattr(args, "n_actions", None)
-    given = [flag for flag, value in (("--task", task_file), ("--env", getattr(args, "env", None)),
-                                      ("--obs-dim/--n-actions", obs_dim if obs_dim is not None else n_actions))
-             if value is not None]
-    if len(given) > 1:
-        raise CliError(f"give one of {', '.join(given)}, not several")
-    if not given and metadata is None:
-        return None
-    try:
-        return resolve_task(task_file, getattr(args, "env", None), obs_dim, n_actions, metadata, source)
-    except TaskError as err:
-        if not given:
-            raise CliError(f"{source}: the bag names no task (foreign bag?): pass --task FILE, or --obs-dim and "
-                           f"--n-actions, or --env for a gym task") from None
-        raise CliError(str(err)) from None
+    return resolve_task(dataset_request(args), metadata, source)
 
 
 # ---- collect ------------------------------------------------------------------------
@@ -145,115 +114,20 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _parse_range(text: str, what: str) -> tuple[int, int]:
-    try:
-        a, b = text.split(":")
-        start, stop = int(a or 0), int(b)
-    except ValueError:
-        raise CliError(f"{what} must look like START:STOP, got {text!r}") from None
-    if not 0 <= start < stop:
-        raise CliError(f"{what} needs 0 <= START < STOP, got {text!r}")
-    return start, stop
+    from cq2l_ros.app.train import parse_range
 
-
-def read_robot_logs(args: argparse.Namespace, task: Any):
-    """The transitions of robot bags (``args.bags``) through the mapping ``args.mapping``, and
-    their task: ``task`` (from the flags), else the first bag's metadata task (bag_recorder_node
-    writes it), else the one derived from the mapping's obs_dim and n_actions. Each bag's counts
-    go to stderr.
-    """
-    from cq2l_ros.data.bags import BagError
-    from cq2l_ros.data.dataset import Transitions
-    from cq2l_ros.robot.bags import bag_topics
-    from cq2l_ros.robot.mapping import MappingError, RobotMapping
-    from cq2l_ros.robot.transitions import read_robot_bag
-    from cq2l_ros.task import TaskError, resolve_task
-
-    parts = []
-    try:
-        mapping = RobotMapping.from_yaml(args.mapping)
-        if task is None:
-            bag_task = bag_topics(args.bags[0]).metadata.get("task")
-            task = resolve_task(bag_task or None, None, mapping.obs_dim, mapping.n_actions, source=str(args.bags[0]))
-        if (task.obs_dim, task.n_actions) != (mapping.obs_dim, mapping.n_actions):
-            raise CliError(f"the task {task.name} ({task.obs_dim} inputs and {task.n_actions} actions) does not fit "
-                           f"the mapping {args.mapping} (it gives {mapping.obs_dim} and {mapping.n_actions})")
-        for bag in args.bags:
-            transitions, summary = read_robot_bag(bag, mapping)
-            print(f"cq2l: {bag}: {summary.line()}; {summary.ambiguity_line()}", file=sys.stderr)
-            if not len(transitions):
-                raise CliError(f"{bag}: no transitions through {args.mapping}")
-            parts.append(transitions)
-    except (BagError, MappingError, TaskError) as err:
-        raise CliError(str(err)) from None
-    return Transitions.join_sources(parts), task  # one log's end is no step into the next log
+    return parse_range(text, what)
 
 
 def load_dataset(args: argparse.Namespace):
-    """Bags or Minari datasets (or, with ``--mapping``, robot bags: ``read_robot_logs``) ->
-    (transitions, task name, description) honouring the subset options; the task itself (flags
-    first, else the first bag's metadata) is left in ``args.resolved_task`` for ``train_config``.
+    """The data of the dataset flags (``app.train.load_dataset``) as (transitions, task name,
+    description); the task is left in ``args.resolved_task``.
     """
-    from cq2l_ros.data.bags import BagError
-    from cq2l_ros.data.minari_io import read_datasets
+    from cq2l_ros.app.train import load_dataset as load
 
-    task = task_from_args(args)
-    if getattr(args, "mapping", None):
-        data, task = read_robot_logs(args, task)
-        described = f"{len(data)} transitions from {len(args.bags)} robot bag(s) through {args.mapping}"
-    else:
-        try:
-            contents = read_datasets(args.bags, task.obs_dim if task else None, task.n_actions if task else None)
-        except BagError as err:
-            raise CliError(str(err)) from None
-        if task is None:
-            task = _task_from_data(args, contents)
-            if contents.transitions.obs_dim != task.obs_dim:
-                raise CliError(f"{args.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the task "
-                               f"{task.name} ({task.obs_dim} inputs)")
-            actions = contents.transitions.actions
-            if len(actions) and int(actions.max()) >= task.n_actions:
-                raise CliError(f"{args.bags[0]}: action {int(actions.max())} is out of range for the task "
-                               f"{task.name} ({task.n_actions} actions)")
-        data = contents.transitions
-        described = f"{len(data)} transitions from {len(args.bags)} bag(s)"
-        # The data's own environment, kept in the checkpoint when it is not the task's.
-        data_env = contents.metadata.get("env_id")
-        args.dataset_env_id = data_env if isinstance(data_env, str) and data_env != task.name else None
-    args.resolved_task = task
-    try:
-        if args.episodes is not None:
-            data = data.select_episodes(range(args.episodes))
-            described += f", first {args.episodes} episodes"
-        if args.episode_range:
-            start, stop = _parse_range(args.episode_range, "--episode-range")
-            data = data.select_episodes(range(start, stop))
-            described += f", episodes {start}:{stop}"
-        if args.window:
-            start, stop = _parse_range(args.window, "--window")
-            if stop > len(data):
-                raise CliError(f"--window {args.window} reaches past the {len(data)} transitions")
-            data = data.take(slice(start, stop))
-            described += f", transitions {start}:{stop}"
-    except ValueError as err:
-        raise CliError(str(err)) from None
-    return data, task.name, described
-
-
-def _task_from_data(args: argparse.Namespace, contents: Any):
-    """The task of data that came with no task flag, from its metadata; for a Minari dataset of
-    a compatible environment (``minari_io.COMPATIBLE_ENVS``) that environment's, said on stderr;
-    ``CliError`` saying what to pass for one of an environment the package cannot evaluate in.
-    """
-    metadata, source = contents.metadata, str(args.bags[0])
-    env_id = metadata.get("env_id")
-    if contents.storage == "minari" and metadata.get("task") is None and isinstance(env_id, str) \
-            and env_id not in ENVS:
-        raise CliError(f"{source}: a dataset of {env_id}, which cq2l cannot evaluate in (it knows "
-                       f"{', '.join(ENVS)}): pass --env ID of one with the same observations, actions and dynamics, "
-                       "or --obs-dim and --n-actions (or --task FILE) to train without validation episodes")
-    if isinstance(metadata.get("task_note"), str):
-        print(f"cq2l: {source}: {metadata['task_note']}", file=sys.stderr)
-    return task_from_args(args, metadata, source)
+    dataset = load(dataset_request(args))
+    args.resolved_task, args.dataset_env_id = dataset.task, dataset.data_env_id
+    return dataset.transitions, dataset.task.name, dataset.described
 
 
 def _add_dataset_args(parser: argparse.ArgumentParser) -> None:
@@ -336,242 +210,36 @@ def learner_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {s.name: getattr(args, s.name) for s in settings()}
 
 
-def environment_defaults(args: argparse.Namespace, task: Any) -> dict[str, Any]:
-    """The settings of the environment's ``config/*.yaml`` a new run of ``task`` takes
-    (``learners.environment_settings``): for a gym preset, those no flag gives, with
-    ``schedule_steps`` unless ``--steps`` is given; ``{}`` for any other task.
-    """
-    from cq2l_ros.learners import environment_settings
+def train_request(args: argparse.Namespace) -> TrainRequest:
+    """The ``cq2l train`` flags as a request."""
+    from cq2l_ros.app.train import TrainRequest
 
-    if not task.is_preset:
-        return {}
-    given = {name for name, value in learner_overrides(args).items() if value is not None}
-    if args.steps is not None:
-        given.add("schedule_steps")
-    return {name: value for name, value in environment_settings(args.learner, task.name).items() if name not in given}
+    given = {name: value for name, value in learner_overrides(args).items() if value is not None}
+    return TrainRequest(dataset_request(args), str(args.out), args.learner, args.steps, given, args.eval_every,
+                        args.eval_episodes, args.checkpoint_every, args.select, args.holdout, args.candidates,
+                        args.resume, args.quiet)
 
 
 def train_config(args: argparse.Namespace, env_id: str) -> LearnerConfig:
-    """The ``LearnerConfig`` of a new ``cq2l train`` run: the preset, the environment's config
-    settings (``environment_defaults``), the flags given, and the learning-rate schedule ending
-    at ``--steps``, for the task of ``load_dataset`` (or of the task flags, or the preset
-    ``env_id``). Leaves the run's length in ``args.steps`` and the config settings taken in
-    ``args.environment_settings``.
+    """The ``LearnerConfig`` of a new ``cq2l train`` run (``app.train.train_config``) for the
+    task of ``load_dataset`` (or of the task flags, or the preset ``env_id``). Leaves the run's
+    length in ``args.steps`` and the config settings taken in ``args.environment_settings``.
     """
-    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, make_config, task_settings
+    from cq2l_ros.app.train import train_config as configure
 
     task = getattr(args, "resolved_task", None) or task_from_args(args) or preset(env_id)
-    from_env = environment_defaults(args, task)
-    args.steps = args.steps if args.steps is not None else from_env.get("schedule_steps", DEFAULT_TRAIN_STEPS)
-    args.environment_settings = from_env
-    given = {name: value for name, value in learner_overrides(args).items() if value is not None}
-    overrides = {**from_env, **given,
-                 **task_settings(task, args.encoding or from_env.get("encoding")), "schedule_steps": args.steps}
-    return make_config(args.learner, **overrides)
-
-
-def _environment_line(task: Any, applied: dict[str, Any]) -> str:
-    """``settings from config/mountaincar.yaml: alpha 4.0, lambda_init data, steps 60000``."""
-    from cq2l_ros.resources import config_file
-
-    parts = [f"{'steps' if name == 'schedule_steps' else name} {value}" for name, value in applied.items()]
-    return f"settings from config/{config_file(task.name).name}: {', '.join(parts)}"
+    run = configure(train_request(args), task)
+    args.steps, args.environment_settings = run.steps, run.environment_settings
+    return run.config
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """`cq2l train`: offline training from bags."""
-    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, Learner
-    from cq2l_ros.training import train_offline
+    from cq2l_ros.app.train import train
 
-    args.learner_given = args.learner is not None
-    args.learner = args.learner or "cq2l"
-    if args.learner not in PRESETS:
-        raise CliError(f"unknown learner {args.learner!r}; known: {', '.join(PRESETS)}")
-    if args.steps is not None and args.steps < 1:
-        raise CliError("--steps must be >= 1")
-    if args.candidates < 1:
-        raise CliError("--candidates must be >= 1")
-    data, env_id, described = load_dataset(args)
-    held_out = None
-    if args.select != "none":
-        data, held_out, described = _hold_out(data, args.holdout, described)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out} is a file, not a folder")
-    ckpt_path = out / "checkpoint.json"
-    changes: list[str] = []
-    args.environment_settings = {}
-    if args.resume and ckpt_path.exists():
-        # The flags given are applied (and reported), the others keep the checkpoint's values;
-        # the schedule is re-planned to end at --steps (README: resuming).
-        try:
-            checkpoint = Checkpoint.load(ckpt_path)
-            saved_learner = checkpoint.metadata.get("learner", args.learner)
-            if args.learner_given and args.learner != saved_learner:
-                raise CliError(f"cannot resume: {ckpt_path} was trained as {saved_learner}, not {args.learner}")
-            args.learner = saved_learner
-            if args.steps is None:  # the checkpoint's run length
-                saved_steps = checkpoint.training_state.get("config", {}).get("schedule_steps")
-                args.steps = saved_steps or DEFAULT_TRAIN_STEPS
-            held_before = checkpoint.metadata.get("holdout_fraction")  # absent: trained on every episode
-            held_now = args.holdout if held_out is not None else None
-            if held_before != held_now:
-                # Otherwise episodes trained on would be scored as held out, or the reverse.
-                raise CliError(f"cannot resume: {ckpt_path} was trained "
-                               + (f"with --holdout {held_before}" if held_before is not None else "with --select none")
-                               + ", not " + (f"--holdout {held_now}" if held_now is not None else "--select none"))
-            learner, changes = Learner.resume(checkpoint, {**learner_overrides(args), "schedule_steps": args.steps})
-        except Cq2lError:
-            raise
-        except (CheckpointError, ValueError) as err:
-            raise CliError(f"cannot resume: {err}") from None
-        trained, wanted = learner.config.task_spec(), args.resolved_task
-        if (trained.name, trained.obs_dim, trained.n_actions) != (wanted.name, wanted.obs_dim, wanted.n_actions):
-            raise CliError(f"cannot resume: {ckpt_path} was trained on {trained.name} ({trained.obs_dim} inputs, "
-                           f"{trained.n_actions} actions), data is {wanted.name} ({wanted.obs_dim}, {wanted.n_actions})")
-        for change in changes:
-            print(f"cq2l train: resume: {change}", file=sys.stderr)
-    else:
-        try:
-            learner = Learner(train_config(args, env_id))
-        except ValueError as err:
-            raise CliError(str(err)) from None
-        if args.environment_settings:
-            print(f"cq2l train: {_environment_line(args.resolved_task, args.environment_settings)}", file=sys.stderr)
-    bar = Progress(f"train {args.learner} {env_id}", args.steps, not args.quiet)
-
-    def progress(done: int, total: int, point) -> None:
-        extra = f"return {point.mean_return:.1f}" if point is not None and point.mean_return == point.mean_return else ""
-        bar.update(done, extra)
-
-    meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described,
-            "dataset_env_id": getattr(args, "dataset_env_id", None), "learner": args.learner,
-            "holdout_fraction": args.holdout if held_out is not None else None}
-    earlier = _saved_candidates(out, learner.updates) if args.resume else []
-    result = train_offline(
-        learner, data, args.steps, args.eval_every, args.eval_episodes,
-        ckpt_path, args.checkpoint_every, meta, progress, args.checkpoint_every, args.candidates,
-    )
-    summary, text = finish_train_run(args, out, env_id, described, learner, result, held_out, changes, earlier)
-    _emit(args, summary, text)
+    result = train(train_request(args))
+    _emit(args, result.summary, result.text)
     return 0
-
-
-def finish_train_run(args: argparse.Namespace, out: Path, env_id: str, described: str, learner, result, held_out,
-                     changes: list[str], earlier: list, scored=None) -> tuple[dict[str, Any], str]:
-    """What `cq2l train` writes after its updates (curve.csv, the selection files with
-    --select) and its summary and line: ``(summary, text)``. Shared by cmd_train and the
-    vectorised sweep, whose members end as `cq2l train` runs (``scored``: the candidates'
-    ``Selection``, computed with the other members').
-    """
-    from cq2l_ros.training import write_curve_csv
-
-    ckpt_path = out / "checkpoint.json"
-    write_curve_csv(out / "curve.csv", result.curve)
-    by_updates = {int(c.metadata["updates"]): c for c in earlier + result.candidates}  # this run's win a tie
-    candidates = [by_updates[u] for u in sorted(by_updates)][-args.candidates:]
-    selection = _select(args, out, candidates, held_out, learner, scored) if held_out is not None else None
-    playable = learner.task.gym_env_id is not None  # a robot task has no environment to evaluate in
-    summary = {
-        "learner": args.learner, "env_id": env_id, "seed": learner.config.seed, "updates": learner.updates,
-        "alpha": learner.config.alpha, "parameters": learner.networks[learner.policy_names[0]].num_parameters,
-        "final_mean_return": result.final.mean if playable else None,
-        "final_std_return": result.final.std if playable else None,
-        "train_seconds": round(result.train_seconds, 2), "wall_seconds": round(result.wall_seconds, 2),
-        "checkpoint": str(ckpt_path), "curve": str(out / "curve.csv"), "dataset": described,
-        "changed_on_resume": changes, "evaluation_split": "validation", "select": args.select,
-        **_environment_summary(learner.task, getattr(args, "environment_settings", {})),
-    }
-    returns = (f"final validation return {result.final.mean:.1f} +- {result.final.std:.1f}" if playable
-               else "no gym environment to evaluate in")
-    text = (f"{args.learner} on {env_id} ({described}): {learner.updates} updates, {returns}; "
-            f"train {result.train_seconds:.1f}s, wall {result.wall_seconds:.1f}s; checkpoint {ckpt_path}")
-    if selection is not None:
-        summary.update({"selected": selection["path"], "selected_updates": selection["selected_updates"],
-                        "selected_score": selection["selected_score"],
-                        "selected_validation_return": selection["selected_validation_return"],
-                        "selection": str(out / SELECTION_NAME)})
-        score = selection["selected_validation_return"]
-        text += (f"; {args.select} selected the policy at {selection['selected_updates']} updates"
-                 + (f" (validation return {score:.1f})" if score is not None else "") + f": {selection['path']}")
-    return summary, text
-
-
-def _environment_summary(task: Any, applied: dict[str, Any]) -> dict[str, Any]:
-    """The summary's record of the environment's config settings a new run took."""
-    from cq2l_ros.resources import config_file
-
-    return {"environment_settings": applied,
-            "environment_config": str(config_file(task.name)) if applied else None}
-
-
-#: Where ``cq2l train --select`` writes, inside --out: the candidates, the selected policy and the scores.
-CANDIDATES_DIR = "candidates"
-SELECTED_NAME = "selected.json"
-SELECTION_NAME = "selection.json"
-
-
-def _hold_out(data, fraction: float, described: str):
-    """``(train, held_out, description)``: the protocol's held-out episodes set aside."""
-    from cq2l_ros.protocol import holdout_split
-
-    try:
-        train, held_out = holdout_split(data, fraction)
-    except ValueError as err:
-        raise CliError(f"--select needs held-out episodes: {err} (or pass --select none)") from None
-    n_held = len(held_out.episode_bounds())
-    return train, held_out, f"{described}; {n_held} episodes ({len(held_out)} transitions) held out for selection"
-
-
-def _saved_candidates(out: Path, upto: int) -> list:
-    """Candidates a run wrote before it was resumed (at most ``upto`` updates), in order."""
-    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-
-    found = []
-    for path in (out / CANDIDATES_DIR).glob("checkpoint_*.json"):
-        try:
-            checkpoint = Checkpoint.load(path)
-        except CheckpointError:
-            continue
-        if int(checkpoint.metadata.get("updates", upto + 1)) <= upto:
-            found.append(checkpoint)
-    return sorted(found, key=lambda c: int(c.metadata["updates"]))
-
-
-def _select(args: argparse.Namespace, out: Path, candidates: list, held_out, learner, scored=None) -> dict[str, Any]:
-    """Score the candidates offline (unless ``scored`` holds their scores), write them, the
-    selected policy and the scores; the report.
-    """
-    from cq2l_ros.checkpoint import GreedyPolicy
-    from cq2l_ros.evaluation import evaluate_policy
-    from cq2l_ros.fileio import write_atomic
-    from cq2l_ros.selection import select_checkpoint
-
-    chosen = (scored if scored is not None and len(scored.scores) == len(candidates)
-              else select_checkpoint(candidates, held_out, args.select, learner.config.gamma))
-    folder = out / CANDIDATES_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    for old in folder.glob("checkpoint_*.json"):  # only the kept candidates stay
-        old.unlink()
-    rows = []
-    for checkpoint, value in zip(candidates, chosen.scores):
-        updates = int(checkpoint.metadata["updates"])
-        checkpoint.save(folder / f"checkpoint_{updates}.json")
-        rows.append({"updates": updates, "score": value})
-    selected = candidates[chosen.index]
-    selected.metadata["selection"] = {"criterion": args.select, "score": chosen.score}
-    path = selected.save(out / SELECTED_NAME)
-    policy = GreedyPolicy(selected)
-    env_id = learner.task.gym_env_id  # None for a robot task: nothing to play
-    validation = (evaluate_policy(lambda o: int(policy.act(o)), env_id, args.eval_episodes, learner.config.seed)
-                  if env_id is not None else None)
-    report = {"criterion": args.select, "held_out_episodes": len(held_out.episode_bounds()),
-              "held_out_transitions": len(held_out), "holdout_fraction": args.holdout, "candidates": rows,
-              "selected_updates": rows[chosen.index]["updates"], "selected_score": chosen.score,
-              "selected_validation_return": validation.mean if validation is not None else None, "path": str(path)}
-    write_atomic(out / SELECTION_NAME, json.dumps(report, indent=2) + "\n")
-    return report
 
 
 # ---- sweep --------------------------------------------------------------------------

@@ -500,7 +500,7 @@ def _cq2l_candidates(out: Path) -> list[dict[str, Any]]:
     """The candidates of a finished ``cq2l train --select fqe`` run in ``out``, with their FQE
     scores and validation returns (the curve's point at their update).
     """
-    from cq2l_ros.cli import CANDIDATES_DIR, SELECTION_NAME
+    from cq2l_ros.app.train import CANDIDATES_DIR, SELECTION_NAME
 
     selection = json.loads((out / SELECTION_NAME).read_text())
     curve = _read_curve(out / "curve.csv")

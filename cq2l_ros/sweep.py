@@ -234,10 +234,12 @@ def group_command(group: Sequence[Member], bags: Sequence[str], common: Sequence
 
 def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str], out: Path) -> dict[str, Any]:
     """Train ``group`` as one stacked computation; every member written as its ``cq2l train``
-    run (``cli.finish_train_run``). ``{"members": {name: {"status", "summary" | "error"}}}``:
+    run (``app.train.finish_train_run``). ``{"members": {name: {"status", "summary" | "error"}}}``:
     a member whose settings ``cq2l train`` refuses fails alone, with its reason.
     """
-    from cq2l_ros.cli import CliError, _hold_out, finish_train_run, load_dataset, train_config
+    from cq2l_ros.app.train import finish_train_run, hold_out, load_dataset, train_config
+    from cq2l_ros.cli import train_request
+    from cq2l_ros.errors import Cq2lError
     from cq2l_ros.learners import PRESETS, Learner
     from cq2l_ros.selection import select_checkpoints
     from cq2l_ros.stacked import train_stacked
@@ -245,43 +247,44 @@ def run_group(group: Sequence[Member], bags: Sequence[str], common: Sequence[str
     outcomes: dict[str, dict[str, Any]] = {}
     ready = []
     for member in group:
-        args = member_arguments(member, bags, common, out)
-        args.learner = args.learner or "cq2l"
-        folder = Path(args.out)
-        if args.learner not in PRESETS:
-            outcomes[member.name] = {"status": "failed", "error": f"cq2l train: error: unknown learner {args.learner!r}"}
+        request = train_request(member_arguments(member, bags, common, out))
+        learner_name = request.learner or "cq2l"
+        folder = Path(request.out)
+        if learner_name not in PRESETS:
+            outcomes[member.name] = {"status": "failed", "error": f"cq2l train: error: unknown learner {learner_name!r}"}
         elif folder.exists() and not folder.is_dir():
             outcomes[member.name] = {"status": "failed",
                                      "error": f"cq2l train: error: --out {folder} is a file, not a folder"}
         else:
-            ready.append((member, args))
+            ready.append((member, request, learner_name))
     if not ready:
         return {"members": outcomes}
     first = ready[0][1]
     try:
-        data, env_id, described = load_dataset(first)  # one dataset: the flags of every member are `common`
+        dataset = load_dataset(first.dataset)  # one dataset: the flags of every member are `common`
+        data, described = dataset.transitions, dataset.described
         held_out = None
         if first.select != "none":
-            data, held_out, described = _hold_out(data, first.holdout, described)
-        for _, args in ready:
-            args.resolved_task = first.resolved_task  # the dataset's task (a bag may carry its own) for every member
-        learners = [Learner(train_config(args, env_id)) for _, args in ready]
-    except (CliError, ValueError) as err:
+            data, held_out, described = hold_out(data, first.holdout, described)
+        # The dataset's task (a bag may carry its own) for every member.
+        runs = [train_config(request, dataset.task, name) for _, request, name in ready]
+        learners = [Learner(run.config) for run in runs]
+    except (Cq2lError, ValueError) as err:
         return {"error": f"cq2l train: error: {err}", "members": outcomes}
-    metas = [{"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner,
-              "holdout_fraction": args.holdout if held_out is not None else None} for _, args in ready]
-    results = train_stacked(learners, data, first.steps, first.eval_every, first.eval_episodes,
-                            [Path(args.out) / "checkpoint.json" for _, args in ready], first.checkpoint_every, metas,
-                            first.checkpoint_every, first.candidates)
+    metas = [{"dataset": [str(b) for b in request.dataset.bags], "dataset_description": described, "learner": name,
+              "holdout_fraction": request.holdout if held_out is not None else None} for _, request, name in ready]
+    results = train_stacked(learners, data, runs[0].steps, first.eval_every, first.eval_episodes,
+                            [Path(request.out) / "checkpoint.json" for _, request, _ in ready], first.checkpoint_every,
+                            metas, first.checkpoint_every, first.candidates)
     scored = [None] * len(ready)
     if held_out is not None:  # every member's candidates scored in one stacked computation
-        scored = select_checkpoints([r.candidates[-args.candidates:] for (_, args), r in zip(ready, results)],
+        scored = select_checkpoints([r.candidates[-request.candidates:] for (_, request, _), r in zip(ready, results)],
                                     held_out, first.select, [learner.config.gamma for learner in learners])
-    for (member, args), learner, result, chosen in zip(ready, learners, results, scored):
-        summary, _ = finish_train_run(args, Path(args.out), env_id, described, learner, result, held_out, [], [],
-                                      chosen)
-        summary["vectorised_group"] = len(ready)
-        outcomes[member.name] = {"status": "ok", "summary": summary}
+    for (member, request, name), run, learner, result, chosen in zip(ready, runs, learners, results, scored):
+        finished = finish_train_run(request, name, dataset.task.name, described, learner, result, held_out, [], [],
+                                    run.environment_settings, chosen)
+        finished.summary["vectorised_group"] = len(ready)
+        outcomes[member.name] = {"status": "ok", "summary": finished.summary}
     return {"members": outcomes}
 
 

@@ -1,0 +1,504 @@
+"""Train a learner offline from bags, with the offline choice among its candidates (``cq2l train``).
+
+``train(TrainRequest) -> TrainResult`` is the one way a run is made: the ``cq2l`` command, the
+study and the QPU study all call it. A request names only what differs from the defaults; the
+learner's settings default to ``LearnerConfig``'s (its preset's, the environment's config file's).
+Bad input is a ``Cq2lError`` with the command's one-line reason.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cq2l_ros.app.progress import Progress
+from cq2l_ros.envs import ENVS
+from cq2l_ros.errors import Cq2lError
+from cq2l_ros.protocol import HOLDOUT_FRACTION
+
+if TYPE_CHECKING:
+    from cq2l_ros.data.dataset import Transitions
+    from cq2l_ros.learners import Learner, LearnerConfig
+    from cq2l_ros.task import TaskSpec
+
+#: Where a run with selection writes, inside its folder: the candidates, the selected policy and the scores.
+CANDIDATES_DIR = "candidates"
+SELECTED_NAME = "selected.json"
+SELECTION_NAME = "selection.json"
+
+
+@dataclass(frozen=True)
+class DatasetRequest:
+    """The data of a run: bags or Minari datasets (with ``mapping``, a robot's logged bags), the
+    task (``task`` file, ``env`` preset or ``obs_dim``/``n_actions``; none: the data's own) and
+    a subset (the first ``episodes``, an ``episode_range`` or a ``window`` ``START:STOP``).
+    """
+
+    bags: tuple[str, ...]
+    env: str | None = None
+    task: str | None = None
+    obs_dim: int | None = None
+    n_actions: int | None = None
+    mapping: str | None = None
+    episodes: int | None = None
+    episode_range: str | None = None
+    window: str | None = None
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Loaded data: its transitions, its task, a one-line description and the environment the
+    data itself names when it is not the task's (kept in the checkpoint).
+    """
+
+    transitions: Transitions
+    task: TaskSpec
+    described: str
+    data_env_id: str | None = None
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """One training run. ``learner`` ``None`` is CQ2L (on ``resume``, the checkpoint's);
+    ``steps`` ``None`` is the environment's config length (on ``resume``, the checkpoint's);
+    ``settings`` holds the ``LearnerConfig`` settings given by name (the others keep the
+    learner's defaults, or on ``resume`` the checkpoint's). ``select`` ``"none"`` trains on
+    every episode; ``"fqe"``/``"td"`` hold out ``holdout`` of them and choose among the
+    last ``candidates`` checkpoints. Everything is written under ``out``.
+    """
+
+    dataset: DatasetRequest
+    out: str = "runs/train"
+    learner: str | None = None
+    steps: int | None = None
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    eval_every: int = 1000
+    eval_episodes: int = 10
+    checkpoint_every: int = 1000
+    select: str = "fqe"
+    holdout: float = HOLDOUT_FRACTION
+    candidates: int = 5
+    resume: bool = False
+    quiet: bool = False
+
+    def overrides(self) -> dict[str, Any]:
+        """Every ``LearnerConfig`` setting: the value given, else ``None``."""
+        from cq2l_ros.learners import settings
+
+        known = {s.name for s in settings()}
+        unknown = sorted(set(self.settings) - known)
+        if unknown:
+            raise Cq2lError(f"unknown learner setting {unknown[0]!r}; known: {', '.join(sorted(known))}")
+        return {name: self.settings.get(name) for name in sorted(known, key=[s.name for s in settings()].index)}
+
+    def given(self) -> dict[str, Any]:
+        """The ``LearnerConfig`` settings given (not ``None``)."""
+        return {name: value for name, value in self.overrides().items() if value is not None}
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run made: its summary (the ``--json`` answer), its one-line report, and the
+    selection report (``None`` with ``select="none"``).
+    """
+
+    summary: dict[str, Any]
+    text: str
+    selection: dict[str, Any] | None = None
+
+
+# ---- data ---------------------------------------------------------------------------
+
+
+def resolve_task(request: DatasetRequest, metadata: dict[str, Any] | None = None, source: str = "data"):
+    """The task the request names, else of the data's ``metadata``; ``None`` when it names none
+    and no metadata is given. ``Cq2lError`` otherwise.
+    """
+    from cq2l_ros.task import TaskError
+    from cq2l_ros.task import resolve_task as resolve
+
+    obs_dim, n_actions = request.obs_dim, request.n_actions
+    given = [flag for flag, value in (("--task", request.task), ("--env", request.env),
+                                      ("--obs-dim/--n-actions", obs_dim if obs_dim is not None else n_actions))
+             if value is not None]
+    if len(given) > 1:
+        raise Cq2lError(f"give one of {', '.join(given)}, not several")
+    if not given and metadata is None:
+        return None
+    try:
+        return resolve(request.task, request.env, obs_dim, n_actions, metadata, source)
+    except TaskError as err:
+        if not given:
+            raise Cq2lError(f"{source}: the bag names no task (foreign bag?): pass --task FILE, or --obs-dim and "
+                            f"--n-actions, or --env for a gym task") from None
+        raise Cq2lError(str(err)) from None
+
+
+def parse_range(text: str, what: str) -> tuple[int, int]:
+    """``START:STOP`` as two ints with ``0 <= START < STOP``; ``what`` names it in the error."""
+    try:
+        a, b = text.split(":")
+        start, stop = int(a or 0), int(b)
+    except ValueError:
+        raise Cq2lError(f"{what} must look like START:STOP, got {text!r}") from None
+    if not 0 <= start < stop:
+        raise Cq2lError(f"{what} needs 0 <= START < STOP, got {text!r}")
+    return start, stop
+
+
+def read_robot_logs(request: DatasetRequest, task: Any):
+    """The transitions of robot bags through ``request.mapping``, and their task: ``task``,
+    else the first bag's metadata task (bag_recorder_node writes it), else the one derived from
+    the mapping's obs_dim and n_actions. Each bag's counts go to stderr.
+    """
+    from cq2l_ros.data.bags import BagError
+    from cq2l_ros.data.dataset import Transitions
+    from cq2l_ros.robot.bags import bag_topics
+    from cq2l_ros.robot.mapping import MappingError, RobotMapping
+    from cq2l_ros.robot.transitions import read_robot_bag
+    from cq2l_ros.task import TaskError
+    from cq2l_ros.task import resolve_task as resolve
+
+    parts = []
+    try:
+        mapping = RobotMapping.from_yaml(request.mapping)
+        if task is None:
+            bag_task = bag_topics(request.bags[0]).metadata.get("task")
+            task = resolve(bag_task or None, None, mapping.obs_dim, mapping.n_actions, source=str(request.bags[0]))
+        if (task.obs_dim, task.n_actions) != (mapping.obs_dim, mapping.n_actions):
+            raise Cq2lError(f"the task {task.name} ({task.obs_dim} inputs and {task.n_actions} actions) does not fit "
+                            f"the mapping {request.mapping} (it gives {mapping.obs_dim} and {mapping.n_actions})")
+        for bag in request.bags:
+            transitions, summary = read_robot_bag(bag, mapping)
+            print(f"cq2l: {bag}: {summary.line()}; {summary.ambiguity_line()}", file=sys.stderr)
+            if not len(transitions):
+                raise Cq2lError(f"{bag}: no transitions through {request.mapping}")
+            parts.append(transitions)
+    except (BagError, MappingError, TaskError) as err:
+        raise Cq2lError(str(err)) from None
+    return Transitions.join_sources(parts), task  # one log's end is no step into the next log
+
+
+def load_dataset(request: DatasetRequest) -> Dataset:
+    """Bags or Minari datasets (or robot bags through a mapping), with the request's subset."""
+    from cq2l_ros.data.bags import BagError
+    from cq2l_ros.data.minari_io import read_datasets
+
+    task = resolve_task(request)
+    data_env_id = None
+    if request.mapping:
+        data, task = read_robot_logs(request, task)
+        described = f"{len(data)} transitions from {len(request.bags)} robot bag(s) through {request.mapping}"
+    else:
+        try:
+            contents = read_datasets(list(request.bags), task.obs_dim if task else None,
+                                     task.n_actions if task else None)
+        except BagError as err:
+            raise Cq2lError(str(err)) from None
+        if task is None:
+            task = _task_from_data(request, contents)
+            if contents.transitions.obs_dim != task.obs_dim:
+                raise Cq2lError(f"{request.bags[0]}: rows of obs_dim {contents.transitions.obs_dim} do not fit the "
+                                f"task {task.name} ({task.obs_dim} inputs)")
+            actions = contents.transitions.actions
+            if len(actions) and int(actions.max()) >= task.n_actions:
+                raise Cq2lError(f"{request.bags[0]}: action {int(actions.max())} is out of range for the task "
+                                f"{task.name} ({task.n_actions} actions)")
+        data = contents.transitions
+        described = f"{len(data)} transitions from {len(request.bags)} bag(s)"
+        # The data's own environment, kept in the checkpoint when it is not the task's.
+        data_env = contents.metadata.get("env_id")
+        data_env_id = data_env if isinstance(data_env, str) and data_env != task.name else None
+    try:
+        if request.episodes is not None:
+            data = data.select_episodes(range(request.episodes))
+            described += f", first {request.episodes} episodes"
+        if request.episode_range:
+            start, stop = parse_range(request.episode_range, "--episode-range")
+            data = data.select_episodes(range(start, stop))
+            described += f", episodes {start}:{stop}"
+        if request.window:
+            start, stop = parse_range(request.window, "--window")
+            if stop > len(data):
+                raise Cq2lError(f"--window {request.window} reaches past the {len(data)} transitions")
+            data = data.take(slice(start, stop))
+            described += f", transitions {start}:{stop}"
+    except Cq2lError:
+        raise
+    except ValueError as err:
+        raise Cq2lError(str(err)) from None
+    return Dataset(data, task, described, data_env_id)
+
+
+def _task_from_data(request: DatasetRequest, contents: Any):
+    """The task of data that came with no task named, from its metadata; for a Minari dataset of
+    a compatible environment (``minari_io.COMPATIBLE_ENVS``) that environment's, said on stderr;
+    ``Cq2lError`` saying what to pass for one of an environment the package cannot evaluate in.
+    """
+    metadata, source = contents.metadata, str(request.bags[0])
+    env_id = metadata.get("env_id")
+    if contents.storage == "minari" and metadata.get("task") is None and isinstance(env_id, str) \
+            and env_id not in ENVS:
+        raise Cq2lError(f"{source}: a dataset of {env_id}, which cq2l cannot evaluate in (it knows "
+                        f"{', '.join(ENVS)}): pass --env ID of one with the same observations, actions and dynamics, "
+                        "or --obs-dim and --n-actions (or --task FILE) to train without validation episodes")
+    if isinstance(metadata.get("task_note"), str):
+        print(f"cq2l: {source}: {metadata['task_note']}", file=sys.stderr)
+    return resolve_task(request, metadata, source)
+
+
+def hold_out(data, fraction: float, described: str):
+    """``(train, held_out, description)``: the protocol's held-out episodes set aside."""
+    from cq2l_ros.protocol import holdout_split
+
+    try:
+        train_part, held_out = holdout_split(data, fraction)
+    except ValueError as err:
+        raise Cq2lError(f"--select needs held-out episodes: {err} (or pass --select none)") from None
+    n_held = len(held_out.episode_bounds())
+    return train_part, held_out, f"{described}; {n_held} episodes ({len(held_out)} transitions) held out for selection"
+
+
+# ---- the learner's configuration ----------------------------------------------------
+
+
+def environment_defaults(request: TrainRequest, learner: str, task: Any) -> dict[str, Any]:
+    """The settings of the environment's ``config/*.yaml`` a new run of ``task`` takes
+    (``learners.environment_settings``): for a gym preset, those the request does not give,
+    with ``schedule_steps`` unless ``steps`` is given; ``{}`` for any other task.
+    """
+    from cq2l_ros.learners import environment_settings
+
+    if not task.is_preset:
+        return {}
+    given = set(request.given())
+    if request.steps is not None:
+        given.add("schedule_steps")
+    return {name: value for name, value in environment_settings(learner, task.name).items() if name not in given}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A new run's ``LearnerConfig``, its length and the environment config settings it took."""
+
+    config: LearnerConfig
+    steps: int
+    environment_settings: dict[str, Any]
+
+
+def train_config(request: TrainRequest, task: Any, learner: str | None = None) -> RunConfig:
+    """The configuration of a new run on ``task``: the preset, the environment's config settings
+    (``environment_defaults``), the settings given, and the learning-rate schedule ending at
+    ``steps``.
+    """
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, make_config, task_settings
+
+    name = learner or request.learner or "cq2l"
+    from_env = environment_defaults(request, name, task)
+    steps = request.steps if request.steps is not None else from_env.get("schedule_steps", DEFAULT_TRAIN_STEPS)
+    given = request.given()
+    overrides = {**from_env, **given,
+                 **task_settings(task, given.get("encoding") or from_env.get("encoding")), "schedule_steps": steps}
+    return RunConfig(make_config(name, **overrides), steps, from_env)
+
+
+def _environment_line(task: Any, applied: dict[str, Any]) -> str:
+    """``settings from config/mountaincar.yaml: alpha 4.0, lambda_init data, steps 60000``."""
+    from cq2l_ros.resources import config_file
+
+    parts = [f"{'steps' if name == 'schedule_steps' else name} {value}" for name, value in applied.items()]
+    return f"settings from config/{config_file(task.name).name}: {', '.join(parts)}"
+
+
+# ---- the run ------------------------------------------------------------------------
+
+
+def train(request: TrainRequest) -> TrainResult:
+    """One offline training run (``cq2l train``): load the data, hold out episodes for the
+    selection, build (or on ``resume`` continue) the learner, train, write the curve, the
+    checkpoints and the selection files under ``request.out``.
+    """
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, Learner
+    from cq2l_ros.training import train_offline
+
+    learner_name = request.learner or "cq2l"
+    if learner_name not in PRESETS:
+        raise Cq2lError(f"unknown learner {learner_name!r}; known: {', '.join(PRESETS)}")
+    if request.steps is not None and request.steps < 1:
+        raise Cq2lError("--steps must be >= 1")
+    if request.candidates < 1:
+        raise Cq2lError("--candidates must be >= 1")
+    dataset = load_dataset(request.dataset)
+    data, described, env_id = dataset.transitions, dataset.described, dataset.task.name
+    held_out = None
+    if request.select != "none":
+        data, held_out, described = hold_out(data, request.holdout, described)
+    out = Path(request.out)
+    if out.exists() and not out.is_dir():
+        raise Cq2lError(f"--out {out} is a file, not a folder")
+    ckpt_path = out / "checkpoint.json"
+    changes: list[str] = []
+    applied: dict[str, Any] = {}
+    steps = request.steps
+    if request.resume and ckpt_path.exists():
+        # The settings given are applied (and reported), the others keep the checkpoint's values;
+        # the schedule is re-planned to end at steps (README: resuming).
+        try:
+            checkpoint = Checkpoint.load(ckpt_path)
+            saved_learner = checkpoint.metadata.get("learner", learner_name)
+            if request.learner is not None and learner_name != saved_learner:
+                raise Cq2lError(f"cannot resume: {ckpt_path} was trained as {saved_learner}, not {learner_name}")
+            learner_name = saved_learner
+            if steps is None:  # the checkpoint's run length
+                saved_steps = checkpoint.training_state.get("config", {}).get("schedule_steps")
+                steps = saved_steps or DEFAULT_TRAIN_STEPS
+            held_before = checkpoint.metadata.get("holdout_fraction")  # absent: trained on every episode
+            held_now = request.holdout if held_out is not None else None
+            if held_before != held_now:
+                # Otherwise episodes trained on would be scored as held out, or the reverse.
+                raise Cq2lError(f"cannot resume: {ckpt_path} was trained "
+                                + (f"with --holdout {held_before}" if held_before is not None else "with --select none")
+                                + ", not " + (f"--holdout {held_now}" if held_now is not None else "--select none"))
+            learner, changes = Learner.resume(checkpoint, {**request.overrides(), "schedule_steps": steps})
+        except Cq2lError:
+            raise
+        except (CheckpointError, ValueError) as err:
+            raise Cq2lError(f"cannot resume: {err}") from None
+        trained, wanted = learner.config.task_spec(), dataset.task
+        if (trained.name, trained.obs_dim, trained.n_actions) != (wanted.name, wanted.obs_dim, wanted.n_actions):
+            raise Cq2lError(f"cannot resume: {ckpt_path} was trained on {trained.name} ({trained.obs_dim} inputs, "
+                            f"{trained.n_actions} actions), data is {wanted.name} ({wanted.obs_dim}, {wanted.n_actions})")
+        for change in changes:
+            print(f"cq2l train: resume: {change}", file=sys.stderr)
+    else:
+        try:
+            run = train_config(request, dataset.task, learner_name)
+            learner = Learner(run.config)
+        except Cq2lError:
+            raise
+        except ValueError as err:
+            raise Cq2lError(str(err)) from None
+        steps, applied = run.steps, run.environment_settings
+        if applied:
+            print(f"cq2l train: {_environment_line(dataset.task, applied)}", file=sys.stderr)
+    assert steps is not None  # set by the checkpoint or the configuration
+    bar = Progress(f"train {learner_name} {env_id}", steps, not request.quiet)
+
+    def progress(done: int, total: int, point) -> None:
+        extra = f"return {point.mean_return:.1f}" if point is not None and point.mean_return == point.mean_return else ""
+        bar.update(done, extra)
+
+    meta = {"dataset": [str(b) for b in request.dataset.bags], "dataset_description": described,
+            "dataset_env_id": dataset.data_env_id, "learner": learner_name,
+            "holdout_fraction": request.holdout if held_out is not None else None}
+    earlier = _saved_candidates(out, learner.updates) if request.resume else []
+    result = train_offline(
+        learner, data, steps, request.eval_every, request.eval_episodes,
+        ckpt_path, request.checkpoint_every, meta, progress, request.checkpoint_every, request.candidates,
+    )
+    return finish_train_run(request, learner_name, env_id, described, learner, result, held_out, changes, earlier,
+                            applied)
+
+
+def finish_train_run(request: TrainRequest, learner_name: str, env_id: str, described: str, learner: Learner,
+                     result: Any, held_out: Any, changes: list[str], earlier: list, applied: dict[str, Any],
+                     scored: Any = None) -> TrainResult:
+    """What a run writes after its updates (curve.csv, the selection files) and its summary and
+    line. Shared by ``train`` and the vectorised sweep, whose members end as ``train`` runs
+    (``scored``: the candidates' ``Selection``, computed with the other members').
+    """
+    from cq2l_ros.training import write_curve_csv
+
+    out = Path(request.out)
+    ckpt_path = out / "checkpoint.json"
+    write_curve_csv(out / "curve.csv", result.curve)
+    by_updates = {int(c.metadata["updates"]): c for c in earlier + result.candidates}  # this run's win a tie
+    candidates = [by_updates[u] for u in sorted(by_updates)][-request.candidates:]
+    selection = _select(request, out, candidates, held_out, learner, scored) if held_out is not None else None
+    playable = learner.task.gym_env_id is not None  # a robot task has no environment to evaluate in
+    summary = {
+        "learner": learner_name, "env_id": env_id, "seed": learner.config.seed, "updates": learner.updates,
+        "alpha": learner.config.alpha, "parameters": learner.networks[learner.policy_names[0]].num_parameters,
+        "final_mean_return": result.final.mean if playable else None,
+        "final_std_return": result.final.std if playable else None,
+        "train_seconds": round(result.train_seconds, 2), "wall_seconds": round(result.wall_seconds, 2),
+        "checkpoint": str(ckpt_path), "curve": str(out / "curve.csv"), "dataset": described,
+        "changed_on_resume": changes, "evaluation_split": "validation", "select": request.select,
+        **_environment_summary(learner.task, applied),
+    }
+    returns = (f"final validation return {result.final.mean:.1f} +- {result.final.std:.1f}" if playable
+               else "no gym environment to evaluate in")
+    text = (f"{learner_name} on {env_id} ({described}): {learner.updates} updates, {returns}; "
+            f"train {result.train_seconds:.1f}s, wall {result.wall_seconds:.1f}s; checkpoint {ckpt_path}")
+    if selection is not None:
+        summary.update({"selected": selection["path"], "selected_updates": selection["selected_updates"],
+                        "selected_score": selection["selected_score"],
+                        "selected_validation_return": selection["selected_validation_return"],
+                        "selection": str(out / SELECTION_NAME)})
+        score = selection["selected_validation_return"]
+        text += (f"; {request.select} selected the policy at {selection['selected_updates']} updates"
+                 + (f" (validation return {score:.1f})" if score is not None else "") + f": {selection['path']}")
+    return TrainResult(summary, text, selection)
+
+
+def _environment_summary(task: Any, applied: dict[str, Any]) -> dict[str, Any]:
+    """The summary's record of the environment's config settings a new run took."""
+    from cq2l_ros.resources import config_file
+
+    return {"environment_settings": applied,
+            "environment_config": str(config_file(task.name)) if applied else None}
+
+
+def _saved_candidates(out: Path, upto: int) -> list:
+    """Candidates a run wrote before it was resumed (at most ``upto`` updates), in order."""
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+
+    found = []
+    for path in (out / CANDIDATES_DIR).glob("checkpoint_*.json"):
+        try:
+            checkpoint = Checkpoint.load(path)
+        except CheckpointError:
+            continue
+        if int(checkpoint.metadata.get("updates", upto + 1)) <= upto:
+            found.append(checkpoint)
+    return sorted(found, key=lambda c: int(c.metadata["updates"]))
+
+
+def _select(request: TrainRequest, out: Path, candidates: list, held_out, learner, scored=None) -> dict[str, Any]:
+    """Score the candidates offline (unless ``scored`` holds their scores), write them, the
+    selected policy and the scores; the report.
+    """
+    from cq2l_ros.checkpoint import GreedyPolicy
+    from cq2l_ros.evaluation import evaluate_policy
+    from cq2l_ros.fileio import write_atomic
+    from cq2l_ros.selection import select_checkpoint
+
+    chosen = (scored if scored is not None and len(scored.scores) == len(candidates)
+              else select_checkpoint(candidates, held_out, request.select, learner.config.gamma))
+    folder = out / CANDIDATES_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("checkpoint_*.json"):  # only the kept candidates stay
+        old.unlink()
+    rows = []
+    for checkpoint, value in zip(candidates, chosen.scores):
+        updates = int(checkpoint.metadata["updates"])
+        checkpoint.save(folder / f"checkpoint_{updates}.json")
+        rows.append({"updates": updates, "score": value})
+    selected = candidates[chosen.index]
+    selected.metadata["selection"] = {"criterion": request.select, "score": chosen.score}
+    path = selected.save(out / SELECTED_NAME)
+    policy = GreedyPolicy(selected)
+    env_id = learner.task.gym_env_id  # None for a robot task: nothing to play
+    validation = (evaluate_policy(lambda o: int(policy.act(o)), env_id, request.eval_episodes, learner.config.seed)
+                  if env_id is not None else None)
+    report = {"criterion": request.select, "held_out_episodes": len(held_out.episode_bounds()),
+              "held_out_transitions": len(held_out), "holdout_fraction": request.holdout, "candidates": rows,
+              "selected_updates": rows[chosen.index]["updates"], "selected_score": chosen.score,
+              "selected_validation_return": validation.mean if validation is not None else None, "path": str(path)}
+    write_atomic(out / SELECTION_NAME, json.dumps(report, indent=2) + "\n")
+    return report
