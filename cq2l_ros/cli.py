@@ -698,6 +698,7 @@ def _member_checkpoint(path_text: str) -> Checkpoint:
 def cmd_ensemble(args: argparse.Namespace) -> int:
     """`cq2l ensemble`: one model serving the mean Q-values of several checkpoints of one task."""
     from cq2l_ros.checkpoint import CheckpointError, ensemble_checkpoint
+    from cq2l_ros.fileio import overwritten_input
 
     if len(args.checkpoints) < 2:
         raise CliError(f"an ensemble needs at least 2 checkpoints, got {len(args.checkpoints)}")
@@ -709,6 +710,9 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise CliError(f"--out {out} is a folder, not a file")
+    clash = overwritten_input([out], [Path(p) / "checkpoint.json" if Path(p).is_dir() else p for p in args.checkpoints])
+    if clash is not None:
+        raise CliError(f"--out {out} would replace the member {clash[1]}: choose another file")
     try:
         combined.save(out)
     except OSError as err:
@@ -736,7 +740,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     try:
         checkpoint = Checkpoint.load(args.checkpoint)
-        written = export_qasm(checkpoint, args.qasm, None if args.obs is None else _parse_obs(args.obs))
+        written = export_qasm(checkpoint, args.qasm, None if args.obs is None else _parse_obs(args.obs),
+                              inputs=[args.checkpoint])
     except (CheckpointError, ExportError) as err:
         raise CliError(str(err)) from None
     except OSError as err:

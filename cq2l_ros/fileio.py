@@ -68,3 +68,25 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # exists, owned by someone else
         return True
     return True
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` name one file: equal after resolving symlinks and ``..``, or,
+    when both exist, one inode (a hard link).
+    """
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet)
+        return False
+
+
+def overwritten_input(outputs: list[Path], inputs: list[str | os.PathLike]) -> tuple[Path, Path] | None:
+    """The first ``(output, input)`` pair where writing ``output`` would replace ``input``, else ``None``."""
+    for output in outputs:
+        for source in inputs:
+            if same_file(output, source):
+                return output, Path(source)
+    return None

@@ -98,3 +98,40 @@ def test_energy_behaviour_reaches_the_mountaincar_goal():
     data, meta = collect_dataset("MountainCar-v0", 2000, "energy", seed=0)
     returns = data.episode_returns()
     assert meta["episodes"] >= 5 and np.max(returns[:-1]) > -200  # some episode reached the goal
+
+
+def quantum_checkpoint(path) -> bytes:
+    """A fresh CartPole CQ2L checkpoint (policy networks A and B) saved at ``path``; its bytes."""
+    from cq2l_ros.learners import Learner, make_config
+
+    Learner(make_config()).checkpoint().save(path)
+    return path.read_bytes()
+
+
+def test_export_never_writes_over_the_checkpoint_it_reads(tmp_path, capsys):
+    ckpt = tmp_path / "checkpoint.json"
+    saved = quantum_checkpoint(ckpt)
+    # The sidecar of checkpoint.qasm is checkpoint.json: the input itself.
+    assert main(["export", str(ckpt), "--qasm", str(tmp_path / "checkpoint.qasm")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l export: error: the sidecar") and "would replace the input" in err and "\n" not in err
+    (tmp_path / "alias.json").symlink_to(ckpt)  # the same file under another name
+    assert main(["export", str(tmp_path / "alias.json"), "--qasm", str(tmp_path / "sub" / ".." / "checkpoint.qasm")]) == 2
+    assert "would replace the input" in capsys.readouterr().err
+    assert main(["export", str(ckpt), "--qasm", str(tmp_path / "alias.qasm")]) == 2
+    assert "would replace the input" in capsys.readouterr().err
+    assert ckpt.read_bytes() == saved and sorted(p.name for p in tmp_path.iterdir()) == ["alias.json", "checkpoint.json"]
+    # Names of their own: the programs p.A.qasm, p.B.qasm and the sidecar p.json.
+    assert main(["export", str(ckpt), "--qasm", str(tmp_path / "p.qasm"), "--json"]) == 0
+    written = json.loads(capsys.readouterr().out)["written"]
+    assert [p.rsplit("/", 1)[1] for p in written] == ["p.A.qasm", "p.B.qasm", "p.json"]
+    assert ckpt.read_bytes() == saved
+
+
+def test_ensemble_never_writes_over_a_member(tmp_path, capsys):
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    saved = quantum_checkpoint(first)
+    quantum_checkpoint(second)
+    assert main(["ensemble", str(first), str(second), "--out", str(first)]) == 2
+    assert "would replace the member" in capsys.readouterr().err
+    assert first.read_bytes() == saved

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cq2l_ros.checkpoint import Checkpoint
-from cq2l_ros.fileio import write_atomic
+from cq2l_ros.fileio import overwritten_input, same_file, write_atomic
 from cq2l_ros.qfunctions import QuantumQ
 from cq2l_ros.quantum.statevector import ring_pairs
 
@@ -106,11 +107,15 @@ def sidecar_path(path: str | os.PathLike) -> Path:
     return path.with_suffix(".json") if path.suffix != ".json" else path.with_name(path.name + ".sidecar.json")
 
 
-def export_qasm(checkpoint: Checkpoint, path: str | os.PathLike, obs: np.ndarray | None = None) -> list[Path]:
+def export_qasm(checkpoint: Checkpoint, path: str | os.PathLike, obs: np.ndarray | None = None,
+                inputs: Sequence[str | os.PathLike] = ()) -> list[Path]:
     """Write one program per policy network and the sidecar JSON; returns the paths written.
 
     With one policy network the program goes to ``path``; with several, to
-    ``<stem>.<network><suffix>`` beside it. The sidecar is ``<stem>.json``.
+    ``<stem>.<network><suffix>`` beside it. The sidecar is ``<stem>.json``. ``ExportError``,
+    before anything is written, if one of these would replace a file of ``inputs`` (the
+    checkpoint read: ``--qasm run/checkpoint.qasm`` names its sidecar ``run/checkpoint.json``)
+    or two of them are one file.
     """
     if checkpoint.architecture.get("kind") != "quantum":
         raise ExportError(f"only quantum circuits export to OpenQASM; this checkpoint holds a "
@@ -125,6 +130,14 @@ def export_qasm(checkpoint: Checkpoint, path: str | os.PathLike, obs: np.ndarray
             raise ExportError(f"--obs needs {first.obs_dim} finite numbers, got {obs.tolist()}")
     path = Path(path)
     programs = _program_paths(path, list(members))
+    outputs = [*programs.values(), sidecar_path(path)]
+    clash = overwritten_input(outputs, list(inputs))
+    if clash is not None:
+        kind = "the sidecar" if clash[0] == outputs[-1] else "the program"
+        raise ExportError(f"{kind} {clash[0]} would replace the input {clash[1]}: choose another program name")
+    if any(same_file(a, b) for i, a in enumerate(outputs) for b in outputs[i + 1:]):
+        raise ExportError(f"the files of {path} would overwrite each other ({', '.join(map(str, outputs))}): "
+                          "choose another program name")
     env_id = checkpoint.metadata.get("env_id", "?")
     written = []
     for name, qf in members.items():
