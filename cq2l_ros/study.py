@@ -1472,6 +1472,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-vectorise", action="store_true", help="train every run alone (default: circuits of one "
                    "shape train as vectorised groups, as cq2l sweep --vectorise)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the results from the finished parts")
+    p.add_argument("--replace-results", action="store_true", help="write OUT even when it reports parts that the "
+                   "new results would not (default: refused, so results are never replaced by fewer parts)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_reproduce)
     return p
@@ -1541,6 +1543,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(rows, indent=2))
         return 0
+    finished = finished_parts(workdir)
+    # What the results will report (the quick run: its own parts; else every finished part).
+    planned = [p.name for p in parts] if args.quick else sorted({*finished, *([] if args.report_only else
+                                                                                [p.name for p in parts])})
+    unfinished = [name for name in planned if name not in finished]
+    if args.report_only and (not planned or unfinished):
+        return _bad(f"nothing to report: {'part ' + unfinished[0] + ' is not' if unfinished else 'no part is'} "
+                    f"finished under {workdir / 'parts'} (run the parts first, or pass the --workdir that holds them)")
+    lost = parts_lost(out, planned)  # checked before any part runs: hours of training never end in a refusal
+    if lost and not args.replace_results:
+        return _bad(f"{out} reports {len(lost)} part(s) that the new results would not ({', '.join(lost[:3])}): "
+                    f"pass --replace-results to replace them, or choose another --out")
     started = time.perf_counter()
     if not args.report_only:
         for i, part in enumerate(parts, 1):
@@ -1555,6 +1569,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             f"{result['wall_seconds']:.0f}s")
     print(json.dumps(result, indent=2) if args.json else text)
     return 0
+
+
+def parts_lost(out: Path, parts: Sequence[str]) -> list[str]:
+    """The parts that the results in ``out`` (its ``parts.json``) report and ``parts`` do not:
+    what writing the results of ``parts`` there would drop. ``[]`` for a new folder.
+    """
+    try:
+        manifests = json.loads((out / "parts.json").read_text())
+        reported = [m["part"] for m in manifests]
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, TypeError, KeyError):  # unreadable: whatever it held would be replaced
+        return [str(out / "parts.json")]
+    return [name for name in reported if name not in set(parts)]
 
 
 def _bad(message: str) -> int:

@@ -141,6 +141,33 @@ def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: P
     assert again["wall_seconds"] >= manifest["wall_seconds"]  # the time spent before is kept, not replaced
 
 
+def test_report_only_refuses_to_replace_results_by_fewer_parts(tuned, tmp_path: Path, capsys) -> None:
+    plan, work, _, _, _ = tuned
+    part, out = plan.parts()[0], tmp_path / "results"
+    study.run_part(plan, part, work, jobs=1, log=lambda _m: None)  # finished (resumed if done before)
+    out.mkdir()
+    reported = [{"part": part.name}, {"part": "acrobot/dqn-s1/quantum"}]
+    (out / "parts.json").write_text(json.dumps(reported))
+    (out / "summary.csv").write_text("kept\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # A workdir with nothing finished: nothing to report, and the results stay.
+    empty = tmp_path / "empty"
+    assert study.main(["--report-only", "--workdir", str(empty), "--out", str(out), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l reproduce: error: nothing to report") and "\n" not in err
+    # Fewer parts than the results report: refused, naming the part that would be lost.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "acrobot/dqn-s1/quantum" in err and "--replace-results" in err and "\n" not in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # Asked for explicitly, the results are replaced by the finished part's.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures",
+                       "--replace-results"]) == 0
+    assert [m["part"] for m in json.loads((out / "parts.json").read_text())] == [part.name]
+    # The same parts again need no flag.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures"]) == 0
+
+
 def test_a_candidate_trained_again_is_tested_again(tuned, tmp_path: Path, monkeypatch) -> None:
     # Test returns are cached by checkpoint path; a run trained again (its folder removed, or a
     # fix) writes new checkpoints at the same paths, which must not inherit the old returns.
