@@ -35,7 +35,7 @@ def clean_env(threads: int | None) -> dict[str, str]:
 
 def train_cmd(bag: Path, out: Path, env_id: str, updates: int) -> list[str]:
     return CQ2L + ["train", str(bag), "--env", env_id, "--steps", str(updates), "--eval-every", str(updates),
-                   "--eval-episodes", "1", "--checkpoint-every", str(updates), "--out", str(out), "--quiet"]
+                   "--eval-episodes", "1", "--checkpoint-every", str(updates), "--out", str(out), "--overwrite", "--quiet"]
 
 
 def timed(cmds: list[list[str]], env: dict[str, str]) -> float:

@@ -270,6 +270,21 @@ def cmd_info(args: argparse.Namespace) -> int:
 # ---- train --------------------------------------------------------------------------
 
 
+def finite_float(text: str) -> float:
+    """The argparse type of every float flag: a finite number (``nan`` would pass every range
+    check, since it compares false, and ``inf`` is no setting's value).
+    """
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def _add_learner_flags(parser: argparse.ArgumentParser) -> None:
     """One flag per ``LearnerConfig`` setting: help, choices and default from its field."""
     from cq2l_ros.learners import PRESETS, settings
@@ -280,7 +295,8 @@ def _add_learner_flags(parser: argparse.ArgumentParser) -> None:
             by_preset = [f"{name} {preset[setting.name]}" for name, preset in PRESETS.items() if setting.name in preset]
             help_text += f" (default {setting.default}" + (f"; {', '.join(by_preset)}" if by_preset else "") + ")"
         # No argparse default: a flag not given means the learner's default, or on --resume the checkpoint's.
-        parser.add_argument(setting.option, dest=setting.name, type=setting.kind, choices=setting.choices or None,
+        kind = finite_float if setting.kind is float else setting.kind
+        parser.add_argument(setting.option, dest=setting.name, type=kind, choices=setting.choices or None,
                             help=help_text)
 
 
@@ -357,10 +373,60 @@ def _environment_line(task: Any, applied: dict[str, Any]) -> str:
     return f"settings from config/{config_file(task.name).name}: {', '.join(parts)}"
 
 
+def run_files(out: Path) -> list[Path]:
+    """The files of a `cq2l train` run (or a sweep member) in ``out``: what ``--overwrite``
+    removes, and nothing else of the folder.
+    """
+    found = [out / name for name in RUN_FILES if (out / name).is_file()]
+    return found + [p for p in sorted((out / CANDIDATES_DIR).glob("checkpoint_*.json")) if _is_candidate(p)]
+
+
+def _is_candidate(path: Path) -> bool:
+    """Whether ``path`` has the name `cq2l train` gives a candidate: ``checkpoint_<updates>.json``."""
+    return path.is_file() and path.name.startswith("checkpoint_") and path.name[len("checkpoint_"):-5].isdigit()
+
+
+def _check_run_folder(args: argparse.Namespace, out: Path) -> bool:
+    """Before a `cq2l train` run reads any data: whether it resumes (``--resume`` and a
+    checkpoint). ``CliError`` for a file as ``out``, or a new run into a folder holding
+    anything without ``--overwrite``. Temporaries of a killed earlier run are removed first.
+    """
+    from cq2l_ros.fileio import remove_stale_temporaries_in
+
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a folder")
+    for folder in (out, out / CANDIDATES_DIR):
+        removed = remove_stale_temporaries_in(folder)
+        if removed:
+            print(f"cq2l train: removed {removed} unfinished temporary file(s) of an interrupted write in {folder}",
+                  file=sys.stderr)
+    ckpt_path = out / "checkpoint.json"
+    resuming = args.resume and ckpt_path.exists()
+    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if not resuming and held and not args.overwrite:
+        listed = ", ".join(held[:3]) + (", ..." if len(held) > 3 else "")
+        how = "--resume to continue its run, " if ckpt_path.exists() else ""
+        raise CliError(f"--out {out} is not empty ({listed}): pass {how}--overwrite to replace the run (only the "
+                       f"files cq2l train writes are removed), or choose another --out")
+    return resuming
+
+
+def _diverged(err: Exception, ckpt_path: Path) -> CliError:
+    """The one-line report of a diverged run, saying what was kept."""
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+
+    try:
+        kept = f"the last finite checkpoint, {ckpt_path} at {Checkpoint.load(ckpt_path).metadata.get('updates')} " \
+               "updates, is kept"
+    except CheckpointError:
+        kept = "no checkpoint was written"
+    return CliError(f"{err}; {kept}")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """`cq2l train`: offline training from bags."""
     from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, Learner
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, DivergenceError, Learner
     from cq2l_ros.training import train_offline
 
     args.learner_given = args.learner is not None
@@ -371,17 +437,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError("--steps must be >= 1")
     if args.candidates < 1:
         raise CliError("--candidates must be >= 1")
+    out = Path(args.out)
+    resuming = _check_run_folder(args, out)
     data, env_id, described = load_dataset(args)
     held_out = None
     if args.select != "none":
         data, held_out, described = _hold_out(data, args.holdout, described)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out} is a file, not a folder")
     ckpt_path = out / "checkpoint.json"
     changes: list[str] = []
     args.environment_settings = {}
-    if args.resume and ckpt_path.exists():
+    if resuming:
         # The flags given are applied (and reported), the others keep the checkpoint's values;
         # the schedule is re-planned to end at --steps (README: resuming).
         try:
@@ -424,12 +489,23 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     meta = {"dataset": [str(b) for b in args.bags], "dataset_description": described, "learner": args.learner,
             "holdout_fraction": args.holdout if held_out is not None else None}
-    earlier = _saved_candidates(out, learner.updates) if args.resume else []
-    result = train_offline(
-        learner, data, args.steps, args.eval_every, args.eval_episodes,
-        ckpt_path, args.checkpoint_every, meta, progress, args.checkpoint_every, args.candidates,
-    )
-    summary, text = finish_train_run(args, out, env_id, described, learner, result, held_out, changes, earlier)
+    earlier = _saved_candidates(out, learner.updates) if resuming else []
+    try:
+        if not resuming:
+            for path in run_files(out):  # --overwrite (a new run in a folder that held anything needs it)
+                path.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK):  # before the first update, not at the first checkpoint
+            raise PermissionError(13, "Permission denied")
+        result = train_offline(
+            learner, data, args.steps, args.eval_every, args.eval_episodes,
+            ckpt_path, args.checkpoint_every, meta, progress, args.checkpoint_every, args.candidates,
+        )
+        summary, text = finish_train_run(args, out, env_id, described, learner, result, held_out, changes, earlier)
+    except DivergenceError as err:
+        raise _diverged(err, ckpt_path) from None
+    except OSError as err:  # read-only or full --out: every file is written atomically, so none is half-written
+        raise CliError(f"--out {out}: cannot write: {err.strerror or err}") from None
     _emit(args, summary, text)
     return 0
 
@@ -486,6 +562,8 @@ def _environment_summary(task: Any, applied: dict[str, Any]) -> dict[str, Any]:
 CANDIDATES_DIR = "candidates"
 SELECTED_NAME = "selected.json"
 SELECTION_NAME = "selection.json"
+#: The files of a run in its --out besides the candidates (``result.json``: a sweep member's summary).
+RUN_FILES = ("checkpoint.json", "curve.csv", SELECTED_NAME, SELECTION_NAME, "result.json")
 
 
 def _hold_out(data, fraction: float, described: str):
@@ -529,7 +607,8 @@ def _select(args: argparse.Namespace, out: Path, candidates: list, held_out, lea
     folder = out / CANDIDATES_DIR
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.glob("checkpoint_*.json"):  # only the kept candidates stay
-        old.unlink()
+        if _is_candidate(old):
+            old.unlink()
     rows = []
     for checkpoint, value in zip(candidates, chosen.scores):
         updates = int(checkpoint.metadata["updates"])
@@ -626,8 +705,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out} is a file, not a folder")
     try:
         results = run_sweep(members, [str(b) for b in args.bags], common, out, args.jobs, on_result, args.ray,
-                            args.vectorise)
-    except RuntimeError as err:
+                            args.vectorise, args.overwrite)
+    except (RuntimeError, ValueError) as err:  # includes SweepSettingsError
         raise CliError(str(err)) from None
     counts = {s: sum(r.status == s for r in results) for s in ("ok", "skipped", "failed")}
     summary = {"members": len(results), **counts, "out": str(out), "report": str(out / "sweep.json"),
@@ -896,7 +975,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="behaviour: dqn (trained online), random, energy (MountainCar heuristic), "
                    "checkpoint (an expert: --checkpoint, epsilon-greedy) (default dqn)")
     p.add_argument("--checkpoint", help="the expert's checkpoint for --policy checkpoint")
-    p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
+    p.add_argument("--epsilon", type=finite_float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment, a data-collection "
                    "seed of the protocol (default 0)")
     p.add_argument("--save-agent", metavar="PATH", help="with --policy dqn: write the best snapshot of the behaviour "
@@ -930,20 +1009,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="offline choice among the candidate policies, on held-out episodes of the data (never the "
                    "environment): fqe (fitted Q evaluation), td (held-out TD error) or none; writes "
                    "OUT/selected.json, OUT/selection.json and OUT/candidates/ (default fqe)")
-    p.add_argument("--holdout", type=float, default=HOLDOUT_FRACTION,
+    p.add_argument("--holdout", type=finite_float, default=HOLDOUT_FRACTION,
                    help=f"share of the dataset's episodes held out for --select, the same for every run "
                    f"(default {HOLDOUT_FRACTION})")
     p.add_argument("--candidates", type=int, default=5, help="candidate policies kept for --select: the final one "
                    "and the latest checkpoints before it (default 5)")
     p.add_argument("--out", default="runs/train", help="folder for checkpoint.json and curve.csv (default runs/train)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json if it exists")
+    p.add_argument("--overwrite", action="store_true", help="start a new run in an OUT that holds files (refused "
+                   "otherwise), removing the files of the run there (checkpoint.json, curve.csv, selected.json, "
+                   "selection.json, result.json, candidates/checkpoint_<updates>.json) and nothing else; with "
+                   "--resume, only when OUT has no checkpoint to resume")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="a grid of train runs (seeds x settings x learners) on a local process pool",
                        description="Every combination of the values given runs as one `cq2l train` in a process of its "
-                       "own, written to OUT/<member>/; members already done are skipped, so re-running resumes.")
+                       "own, written to OUT/<member>/; members already done with the same settings are skipped, so re-running "
+                       "resumes (one done with other settings is refused, or with --overwrite run again).")
     _add_dataset_args(p)
     p.add_argument("--learner", action=_SweepAxis, help="comma-separated learners (default cq2l)")
     p.add_argument("--seeds", dest="seed", action=_SweepAxis,
@@ -965,6 +1049,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the members as Ray tasks: alone, on a local Ray instance of --jobs CPUs; with an address "
                    "(auto, ray://head:10001), on that cluster (needs Ray installed and shared storage for bags and --out)")
     p.add_argument("--out", default="runs/sweep", help="folder of the member folders and sweep.json (default runs/sweep)")
+    p.add_argument("--overwrite", action="store_true", help="run again the members done before with other settings "
+                   "(other bags or shared flags such as --steps), which are refused otherwise")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_sweep)

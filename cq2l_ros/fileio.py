@@ -90,3 +90,18 @@ def overwritten_input(outputs: list[Path], inputs: list[str | os.PathLike]) -> t
             if same_file(output, source):
                 return output, Path(source)
     return None
+
+
+def remove_stale_temporaries_in(folder: str | os.PathLike) -> int:
+    """``remove_stale_temporaries`` for every file of ``folder``: the temporaries that killed
+    ``write_atomic`` calls left there, whatever file they were for; how many were removed.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    targets = set()
+    for tmp in folder.glob(".*.tmp"):
+        parts = tmp.name[1:].rsplit(".", 3)  # <target>.<pid>.<hex>.tmp
+        if len(parts) == 4 and parts[1].isdigit():
+            targets.add(parts[0])
+    return sum(remove_stale_temporaries(folder / target) for target in sorted(targets))

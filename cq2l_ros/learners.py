@@ -17,17 +17,29 @@ truncation still bootstraps: only ``terminated`` stops it. Adam with per-group l
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from functools import partial
 from typing import Any
 
 import numpy as np
 
-from cq2l_ros.checkpoint import Checkpoint
+from cq2l_ros.checkpoint import MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH, Checkpoint
 from cq2l_ros.data.dataset import Transitions
 from cq2l_ros.optim import Adam
 from cq2l_ros.qfunctions import QFunction, build_qfunction, make_qfunction
-from cq2l_ros.task import TaskSpec, preset, scale_from_data
+from cq2l_ros.task import MAX_LAYERS, TaskSpec, preset, scale_from_data
+
+#: The largest ``batch_size``: a batch of the largest circuit's states (8 qubits, 32 layers
+#: kept for the backward pass) still fits in well under a GiB, and any dataset of the study
+#: is sampled many times over. A checkpoint or flag asking for more is refused, not allocated.
+MAX_BATCH_SIZE = 4096
+
+
+class DivergenceError(ValueError):
+    """Training produced a non-finite loss or parameter: the run cannot go on (its last finite
+    checkpoint is all there is to keep).
+    """
 
 
 def default_learning_rates() -> dict[str, float]:
@@ -58,9 +70,20 @@ class Setting:
         return self.flag or "--" + self.name.replace("_", "-")
 
     def check(self, value: Any) -> None:
-        """``ValueError`` naming the setting if ``value`` is outside its choices or range."""
+        """``ValueError`` naming the setting if ``value`` is not of its kind (an integer for an
+        integer setting, a finite number for a float one), or outside its choices or range.
+        """
         if value is None:
             return
+        if self.kind is int and (not isinstance(value, int) or isinstance(value, bool)):
+            raise ValueError(f"{self.name} must be an integer, got {value!r}")
+        if self.kind is float:
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ValueError(f"{self.name} must be a number, got {value!r}")
+            if not math.isfinite(value):  # NaN passes every comparison below
+                raise ValueError(f"{self.name} must be a finite number, got {value!r}")
+        if self.kind is str and not isinstance(value, str):
+            raise ValueError(f"{self.name} must be a string, got {value!r}")
         if self.choices and value not in self.choices:
             raise ValueError(f"{self.name} must be one of {', '.join(self.choices)}, got {value!r}")
         if self.minimum is not None and value < self.minimum:
@@ -85,7 +108,7 @@ class LearnerConfig:
     task: dict[str, Any] | None = None  # TaskSpec.to_dict() of the task; None: the preset of env_id
     qfunction: str = "quantum"  # quantum | single_qubit | mlp (set by the learner preset)
     n_layers: int | None = _setting(None, "circuit layers (default: the environment's, 5)", kind=int, minimum=1,
-                                    flag="--layers")
+                                    maximum=MAX_LAYERS, flag="--layers")
     encoding: str = _setting("linear", "circuit input encoding: RX(lam*s) (the paper's runs) or RX(arctan(lam*s)) (Eq. 5)",
                              choices=("linear", "arctan"))
     double_q: bool = True  # set by the learner preset
@@ -94,7 +117,7 @@ class LearnerConfig:
     gamma: float = _setting(0.99, "discount", minimum=0.0, maximum=1.0)
     # 32, not the paper's 16: chosen by the protocol on validation episodes (scripts/stabilise.py,
     # docs/results/stabilise.csv); 16 left half of CartPole's seeds short of 190 on one dataset.
-    batch_size: int = _setting(32, "transitions per update (the paper: 16)", minimum=1)
+    batch_size: int = _setting(32, "transitions per update (the paper: 16)", minimum=1, maximum=MAX_BATCH_SIZE)
     huber_delta: float = _setting(1.0, "Huber loss threshold of the TD error", minimum=0.0)
     target_update_interval: int = _setting(100, "updates between target-network copies (only without double Q)",
                                            minimum=1)
@@ -117,8 +140,23 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         for setting in settings():
             setting.check(getattr(self, setting.name))
-        if self.schedule_steps < 0:
-            raise ValueError(f"schedule_steps must be >= 0, got {self.schedule_steps}")
+        if type(self.schedule_steps) is not int or self.schedule_steps < 0:
+            raise ValueError(f"schedule_steps must be an integer >= 0, got {self.schedule_steps!r}")
+        if not isinstance(self.env_id, str):
+            raise ValueError(f"env_id must be a string, got {self.env_id!r}")
+        if self.qfunction not in QFUNCTIONS:
+            raise ValueError(f"qfunction must be one of {', '.join(QFUNCTIONS)}, got {self.qfunction!r}")
+        if type(self.double_q) is not bool:
+            raise ValueError(f"double_q must be true or false, got {self.double_q!r}")
+        hidden = self.mlp_hidden
+        if (not isinstance(hidden, tuple) or not 1 <= len(hidden) <= MAX_HIDDEN_LAYERS
+                or not all(type(w) is int and 1 <= w <= MAX_HIDDEN_WIDTH for w in hidden)):
+            raise ValueError(f"mlp_hidden must be 1 to {MAX_HIDDEN_LAYERS} layer widths of 1 to {MAX_HIDDEN_WIDTH}, "
+                             f"got {hidden!r}")
+        rates = self.learning_rates
+        if not isinstance(rates, dict) or not all(
+                isinstance(k, str) and type(v) in (int, float) and math.isfinite(v) and v >= 0 for k, v in rates.items()):
+            raise ValueError(f"learning_rates must map groups to finite rates >= 0, got {rates!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.objective == BEHAVIOR_CLONING and self.double_q:
@@ -136,13 +174,15 @@ class LearnerConfig:
 
     @classmethod
     def from_dict(cls, obj: dict[str, Any]) -> LearnerConfig:
-        """Inverse of ``to_dict``; unknown keys are an error."""
+        """Inverse of ``to_dict``; unknown keys and values of the wrong kind or range are an error."""
+        if not isinstance(obj, dict):
+            raise ValueError(f"learner settings must be an object, got {type(obj).__name__}")
         known = {f.name for f in fields(cls)}
         unknown = set(obj) - known
         if unknown:
             raise ValueError(f"unknown learner settings: {sorted(unknown)}")
         obj = dict(obj)
-        if "mlp_hidden" in obj:
+        if isinstance(obj.get("mlp_hidden"), list):
             obj["mlp_hidden"] = tuple(obj["mlp_hidden"])
         return cls(**obj)
 
@@ -153,6 +193,9 @@ def settings() -> list[Setting]:
         Setting(f.name, f.default, **f.metadata[SETTING]) for f in fields(LearnerConfig) if SETTING in f.metadata
     ]
 
+
+#: The Q-function kinds (``qfunctions.make_qfunction``).
+QFUNCTIONS = ("quantum", "single_qubit", "mlp")
 
 #: Training objectives: the Q-learning update of this module, or behaviour cloning.
 BEHAVIOR_CLONING = "behavior_cloning"
@@ -461,8 +504,12 @@ class Learner:
         return "online", x.backward(cache, dlogits), UpdateStats(loss, accuracy, float(np.mean(logits)))
 
     def _step(self, x_name: str, grads: dict[str, np.ndarray], stats: UpdateStats) -> UpdateStats:
-        """Apply ``grads`` to network ``x_name`` and advance the update count (and the target copy)."""
-        self.optimizers[x_name].step(grads, self.lr_scale())
+        """Apply ``grads`` to network ``x_name`` and advance the update count (and the target copy).
+        ``DivergenceError`` (before anything changes) if the batch's loss is not finite.
+        """
+        check_finite_stats(stats, self.updates + 1, self.config)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported as a DivergenceError instead
+            self.optimizers[x_name].step(grads, self.lr_scale())
         self.updates += 1
         if not self.config.double_q and self.updates % self.config.target_update_interval == 0:
             self.networks["target"].set_params(self.networks["online"].params)
@@ -470,8 +517,24 @@ class Learner:
 
     # ---- checkpoints -------------------------------------------------------------------
 
+    def check_finite(self) -> None:
+        """``DivergenceError`` if a parameter or optimiser moment is NaN or infinite: such a
+        learner cannot be saved (JSON has no such numbers) nor trained any further.
+        """
+        arrays = [(f"parameters {key} of network {name}", value) for name, q in self.networks.items()
+                  for key, value in q.params.items()]
+        arrays += [(f"the Adam moments of network {name}", value) for name, opt in self.optimizers.items()
+                   for value in (*opt.m.values(), *opt.v.values())]
+        for where, value in arrays:
+            if not np.all(np.isfinite(value)):
+                raise DivergenceError(f"training diverged by update {self.updates}: NaN or infinity in {where} "
+                                      f"({_settings_hint(self.config)})")
+
     def checkpoint(self, metadata: dict[str, Any] | None = None, include_training_state: bool = True) -> Checkpoint:
-        """The learner as a checkpoint (optimiser state and rng included for resuming)."""
+        """The learner as a checkpoint (optimiser state and rng included for resuming);
+        ``DivergenceError`` if its numbers are no longer finite (``check_finite``).
+        """
+        self.check_finite()
         any_net = next(iter(self.networks.values()))
         state = None
         if include_training_state:
@@ -503,19 +566,78 @@ class Learner:
         ``resume_config``): the learner and one line per changed setting.
         """
         state = checkpoint.training_state
-        if not state or "config" not in state:
+        if not isinstance(state, dict) or "config" not in state:
             raise ValueError("checkpoint has no training state to resume from")
-        config, changes = resume_config(LearnerConfig.from_dict(state["config"]), overrides or {})
+        try:
+            saved = LearnerConfig.from_dict(state["config"])
+        except (TypeError, ValueError) as err:  # TaskError is a ValueError
+            raise ValueError(f"training_state.config: {err}") from None
+        config, changes = resume_config(saved, overrides or {})
         networks = {name: build_qfunction(checkpoint.architecture, params) for name, params in checkpoint.networks.items()}
         expected = {"A", "B"} if config.double_q else {"online", "target"}
         if set(networks) != expected:
             raise ValueError(f"checkpoint networks {sorted(networks)} do not fit the learner ({sorted(expected)})")
         learner = cls(config, networks)
+        _check_training_state(state, learner)
         for name, opt in learner.optimizers.items():
             opt.load_state(state["optimizers"][name])
-        learner.updates = int(state["updates"])
-        learner.rng.bit_generator.state = _restore_rng_state(state["rng"])
+        learner.updates = state["updates"]
+        try:
+            learner.rng.bit_generator.state = _restore_rng_state(state["rng"])
+        except (TypeError, ValueError, OverflowError) as err:
+            raise ValueError(f"training_state.rng: {err}") from None
         return learner, changes
+
+
+def _settings_hint(config: LearnerConfig) -> str:
+    return f"alpha {config.alpha:g}, gamma {config.gamma:g} or the learning rates are too large for this data"
+
+
+def check_finite_stats(stats: UpdateStats, update: int, config: LearnerConfig) -> None:
+    """``DivergenceError`` if update number ``update`` reported a non-finite loss, gap or mean
+    Q-value (checked on every update: three floats, cheaper than the parameters).
+    """
+    values = (stats.td_loss, stats.conservative_gap, stats.mean_q)
+    if not all(math.isfinite(v) for v in values):
+        raise DivergenceError(f"training diverged at update {update}: TD loss {values[0]:g}, conservative gap "
+                              f"{values[1]:g}, mean Q {values[2]:g} ({_settings_hint(config)})")
+
+
+def _check_training_state(state: Any, learner: Learner) -> None:
+    """``ValueError`` naming the first part of a resumable ``training_state`` that does not fit
+    ``learner`` (built from its config and the checkpoint's networks): the step count, each
+    trained network's Adam step and moments (shapes, finite, ``v >= 0``) and the rng state.
+    """
+    updates = state.get("updates")
+    if not isinstance(updates, int) or isinstance(updates, bool) or updates < 0:
+        raise ValueError(f"training_state.updates must be an integer >= 0, got {updates!r}")
+    optimizers = state.get("optimizers")
+    if not isinstance(optimizers, dict) or set(optimizers) != set(learner.optimizers):
+        found = sorted(optimizers) if isinstance(optimizers, dict) else type(optimizers).__name__
+        raise ValueError(f"training_state.optimizers must hold {sorted(learner.optimizers)}, got {found}")
+    for name, opt in optimizers.items():
+        where = f"training_state.optimizers.{name}"
+        if not isinstance(opt, dict) or set(opt) != {"t", "m", "v"}:
+            raise ValueError(f"{where} must hold t, m and v")
+        if not isinstance(opt["t"], int) or isinstance(opt["t"], bool) or opt["t"] < 0:
+            raise ValueError(f"{where}.t must be an integer >= 0, got {opt['t']!r}")
+        params = learner.networks[name].params
+        for key in ("m", "v"):
+            moments = opt[key]
+            if not isinstance(moments, dict) or set(moments) != set(params):
+                raise ValueError(f"{where}.{key} must hold a moment of each of {sorted(params)}")
+            for param, value in moments.items():
+                if not isinstance(value, np.ndarray) or value.shape != params[param].shape:
+                    raise ValueError(f"{where}.{key}.{param} must be an array of shape {list(params[param].shape)}")
+                if not np.all(np.isfinite(value)) or (key == "v" and np.any(value < 0)):
+                    raise ValueError(f"{where}.{key}.{param} must be finite" + (" and >= 0" if key == "v" else ""))
+    rng = state.get("rng")
+    if (not isinstance(rng, dict) or set(rng) != {"bit_generator", "state", "inc", "has_uint32", "uinteger"}
+            or rng["bit_generator"] != "PCG64"
+            or not all(isinstance(rng[k], str) and rng[k].isdigit() and len(rng[k]) <= 40 for k in ("state", "inc"))
+            or rng["has_uint32"] not in (0, 1) or type(rng["has_uint32"]) is not int
+            or type(rng["uinteger"]) is not int or not 0 <= rng["uinteger"] < 2**32):
+        raise ValueError("training_state.rng must be a PCG64 state (bit_generator, state, inc, has_uint32, uinteger)")
 
 
 def _jsonable_rng_state(rng: np.random.Generator) -> dict[str, Any]:

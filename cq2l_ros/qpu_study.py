@@ -164,6 +164,8 @@ def _cq2l(argv: list[str]) -> dict[str, Any]:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = main([*argv, "--json", "--quiet"])
+    if code == 130:  # Ctrl-C, which main reported as its exit code: still an interrupt here
+        raise KeyboardInterrupt
     if code != 0:
         raise RuntimeError(f"cq2l {' '.join(argv)} failed (exit code {code})")
     return json.loads(out.getvalue())
@@ -199,7 +201,7 @@ def prepare_policy(plan: EnvPlan, workdir: Path, extra_train_flags: list[str] | 
     else:
         log(f"training on {plan.env_id}: cq2l train {data} {' '.join(flags)} --select fqe")
         start = time.perf_counter()
-        summary = _cq2l(["train", data, *flags, "--select", "fqe", "--out", str(run)])
+        summary = _cq2l(["train", data, *flags, "--select", "fqe", "--out", str(run), "--overwrite"])  # flags changed
         summary["flags"] = flags
         summary["seconds"] = round(time.perf_counter() - start, 1)
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")

@@ -451,6 +451,8 @@ def _cq2l_json(argv: list[str]) -> dict[str, Any]:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = main([*argv, "--json", "--quiet"])
+    if code == 130:  # Ctrl-C, which main reported as its exit code: still an interrupt here
+        raise KeyboardInterrupt
     if code != 0:
         raise RuntimeError(f"cq2l {' '.join(argv[:3])} ... failed (exit code {code})")
     return json.loads(out.getvalue())
@@ -491,8 +493,9 @@ def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
 def _train_cq2l(run: RunSpec, out: Path) -> float:
     """Train one run with ``cq2l train``; its update time (evaluations excluded)."""
     common, own = train_flags(run)
+    # A run without run.json was interrupted: its folder is the study's to start again.
     summary = _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair),
-                          "--out", str(out)])
+                          "--out", str(out), "--overwrite"])
     return float(summary.get("train_seconds", float("nan")))
 
 

@@ -2,9 +2,11 @@
 
 Each member is one ``cq2l train`` run in a process of its own (one BLAS thread, so ``--jobs N``
 runs fill N cores without fighting over them), written to ``OUT/<member>/`` exactly as a
-``cq2l train --out OUT/<member>`` run would be, plus ``result.json`` (its summary). A member
-whose ``result.json`` exists is skipped, so an interrupted sweep is resumed by running the same
-command again. A member that fails is reported with its one-line reason; the others go on.
+``cq2l train --out OUT/<member>`` run would be, plus ``result.json`` (its summary and the
+settings it ran with). A member whose ``result.json`` exists with the settings asked for is
+skipped, so an interrupted sweep is resumed by running the same command again; one of other
+settings (the bags, a shared flag such as ``--steps``, its own) is refused, or with ``overwrite``
+run again. A member that fails is reported with its one-line reason; the others go on.
 
 With ``vectorise`` the members whose circuits share a shape (``stacked.stack_key``: quantum
 circuits of one depth and encoding, one batch size; any seeds, alphas, schedules, CQ2L and its
@@ -40,7 +42,8 @@ class Member:
     def train_argv(self, bags: Sequence[str], common: Sequence[str], out: Path) -> list[str]:
         """``cq2l train`` arguments of this member, writing into ``out / name``."""
         flags = [part for option, value in self.settings.items() for part in (option, value)]
-        return ["train", *bags, *common, *flags, "--out", str(out / self.name), "--json", "--quiet"]
+        # --overwrite: a member folder without a result is the sweep's own leftover (an interrupted run)
+        return ["train", *bags, *common, *flags, "--out", str(out / self.name), "--overwrite", "--json", "--quiet"]
 
 
 @dataclass
@@ -51,6 +54,56 @@ class MemberResult:
     status: str
     summary: dict[str, Any] = field(default_factory=dict)
     error: str = ""
+
+
+class SweepSettingsError(ValueError):
+    """A member done before with other settings than the ones asked for; the message names one."""
+
+
+#: The key of ``result.json`` that holds the settings a member ran with.
+SETTINGS_KEY = "sweep_settings"
+
+
+def member_settings(member: Member, bags: Sequence[str], common: Sequence[str]) -> dict[str, Any]:
+    """Everything that makes a member's run: its bags, the shared flags and its own (plain JSON)."""
+    return {"bags": list(bags), "common": list(common), "settings": dict(member.settings)}
+
+
+def settings_difference(stored: dict[str, Any] | None, asked: dict[str, Any]) -> str | None:
+    """``None`` if ``stored`` (a member's recorded settings) equals ``asked``, else what differs,
+    e.g. ``--steps 20, not 60``.
+    """
+    if stored == asked:
+        return None
+    if not isinstance(stored, dict):
+        return "settings not recorded"
+    if stored.get("bags") != asked["bags"]:
+        return f"bags {' '.join(map(str, stored.get('bags') or []))}, not {' '.join(asked['bags'])}"
+
+    def flags(record: dict[str, Any]) -> dict[str, Any]:
+        common = list(record.get("common") or [])
+        return {**dict(zip(common[::2], common[1::2])), **dict(record.get("settings") or {})}
+
+    before, now = flags(stored), flags(asked)
+    for flag in [*now, *(f for f in before if f not in now)]:
+        if before.get(flag) != now.get(flag):
+            return (f"{flag} {before[flag] if flag in before else '(not given)'}, "
+                    f"not {now[flag] if flag in now else '(not given)'}")
+    return "other settings"
+
+
+def _stored_settings(result: dict[str, Any], out: Path, name: str) -> dict[str, Any] | None:
+    """The settings a member ran with: its ``result.json``'s, else (written before they were
+    recorded there) the ``sweep.json`` entry that reports it done.
+    """
+    if SETTINGS_KEY in result:
+        return result[SETTINGS_KEY]
+    try:
+        report = json.loads((out / "sweep.json").read_text())
+        entry = next(m for m in report["members"] if m["name"] == name and m["status"] == "ok")
+        return {"bags": report["bags"], "common": report["common"], "settings": entry["settings"]}
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        return None
 
 
 def member_name(settings: dict[str, str]) -> str:
@@ -78,6 +131,7 @@ def run_sweep(
     on_result: Callable[[MemberResult, int, int], None] | None = None,
     ray_address: str | None = None,
     vectorise: bool = False,
+    overwrite: bool = False,
 ) -> list[MemberResult]:
     """Run every member not done yet, ``jobs`` at a time; write ``out/sweep.json`` at the end.
 
@@ -87,18 +141,36 @@ def run_sweep(
     each instead of on the local pool; a local instance gets ``jobs`` CPUs, a cluster's CPUs are its own.
     Every node of a cluster must see the bags and ``out`` at the same paths (shared storage).
     With ``vectorise``, members sharing a circuit shape run in stacked groups (module docstring).
+    A member done before with other settings is a ``SweepSettingsError`` before anything runs,
+    unless ``overwrite`` (then it runs again).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    out.mkdir(parents=True, exist_ok=True)
     results: list[MemberResult] = []
-    todo = []
+    todo, again = [], []
     for member in members:
         done = out / member.name / "result.json"
-        if done.exists():
-            results.append(MemberResult(member, "skipped", json.loads(done.read_text())))
-        else:
+        if not done.exists():
             todo.append(member)
+            continue
+        try:
+            summary = json.loads(done.read_text())
+        except (OSError, ValueError):
+            summary = None
+        stored = _stored_settings(summary, out, member.name) if isinstance(summary, dict) else None
+        differs = settings_difference(stored, member_settings(member, bags, common))
+        if differs is None:
+            summary.pop(SETTINGS_KEY, None)
+            results.append(MemberResult(member, "skipped", summary))
+        elif overwrite:
+            again.append(done)
+            todo.append(member)
+        else:
+            raise SweepSettingsError(f"{out / member.name} was run with {differs}: pass --overwrite to run the "
+                                     f"members of other settings again, or choose another --out")
+    for done in again:  # only once every member is known to be runnable
+        done.unlink()
+    out.mkdir(parents=True, exist_ok=True)
     for r in results:
         if on_result is not None:
             on_result(r, len(results), len(members))
@@ -106,7 +178,8 @@ def run_sweep(
     def finished(member: Member, outcome: dict[str, Any]) -> None:
         result = MemberResult(member, outcome["status"], outcome.get("summary", {}), outcome.get("error", ""))
         if result.status == "ok":
-            write_atomic(out / member.name / "result.json", json.dumps(result.summary, indent=2))
+            record = {**result.summary, SETTINGS_KEY: member_settings(member, bags, common)}
+            write_atomic(out / member.name / "result.json", json.dumps(record, indent=2))
         results.append(result)
         if on_result is not None:
             on_result(result, len(results), len(members))

@@ -16,7 +16,7 @@ from cq2l_ros import protocol
 from cq2l_ros.checkpoint import Checkpoint
 from cq2l_ros.data.dataset import ReplayBuffer, Transitions
 from cq2l_ros.evaluation import EvalResult, evaluate_policy
-from cq2l_ros.learners import Learner, UpdateStats
+from cq2l_ros.learners import Learner, UpdateStats, check_finite_stats
 
 
 @dataclass
@@ -108,6 +108,7 @@ class RunRecord:
     def after_update(self, stats: UpdateStats, seconds: float) -> None:
         """Account for one update that took ``seconds``: curve, checkpoint, candidate, progress."""
         learner, result, steps = self.learner, self.result, self.steps
+        check_finite_stats(stats, learner.updates, learner.config)  # a diverged run stops before its next save
         result.train_seconds += seconds
         self._sums[0] += stats.td_loss
         self._sums[1] += stats.conservative_gap
@@ -160,7 +161,9 @@ def train_offline(
     evaluating greedily on validation episodes every ``eval_every`` updates and at the end.
     Every ``candidate_every`` updates (0: only at the end) the policy becomes a candidate;
     the last ``keep_candidates`` are kept, the final policy always among them. ``ValueError``
-    if the learner's linear schedule has already ended (the remaining updates would do nothing).
+    if the learner's linear schedule has already ended (the remaining updates would do nothing);
+    ``learners.DivergenceError`` if the loss or the parameters stop being finite, the checkpoint
+    file then being the last one written (never a non-finite one).
     """
     check_can_train(learner, dataset, steps)
     buffer = ReplayBuffer.of(dataset)

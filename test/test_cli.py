@@ -135,3 +135,157 @@ def test_ensemble_never_writes_over_a_member(tmp_path, capsys):
     assert main(["ensemble", str(first), str(second), "--out", str(first)]) == 2
     assert "would replace the member" in capsys.readouterr().err
     assert first.read_bytes() == saved
+
+
+def small_bag(tmp_path) -> str:
+    return str(write_bag(tmp_path / "bag", make_transitions(200)))
+
+
+TRAIN = ["--env", "CartPole-v0", "--eval-every", "10", "--eval-episodes", "1", "--checkpoint-every", "5",
+         "--select", "none", "--quiet"]
+
+
+def one_line_error(capsys, command: str = "train") -> str:
+    """The error line, the last of stderr (a resume reports its changed settings before it)."""
+    err = capsys.readouterr().err.strip()
+    last = err.splitlines()[-1]
+    assert last.startswith(f"cq2l {command}: error:") and "Traceback" not in err, err
+    assert all(line.startswith(f"cq2l {command}: resume:") for line in err.splitlines()[:-1]), err
+    return last
+
+
+def test_train_refuses_a_folder_that_holds_a_run_and_overwrite_removes_only_its_files(tmp_path, capsys):
+    bag, out = small_bag(tmp_path), tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--select", "td", "--candidates", "2",
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    mine = out / "candidates" / "checkpoint_best.json"  # a user's copy, and a file of their own
+    mine.write_bytes((out / "candidates" / "checkpoint_10.json").read_bytes())
+    (out / "notes.txt").write_text("keep me")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert "is not empty" in err and "--resume" in err and "--overwrite" in err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # A folder of other files is refused too.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "data.csv").write_text("1\n")
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(other)]) == 2
+    assert "--overwrite" in one_line_error(capsys)
+    # --overwrite: a new run; the old run's files go, the others stay.
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out), "--overwrite"]) == 0
+    capsys.readouterr()
+    assert Checkpoint.load(out / "checkpoint.json").metadata["updates"] == 5
+    assert not (out / "selection.json").exists() and not (out / "candidates" / "checkpoint_10.json").exists()
+    assert mine.read_bytes() == before[mine] and (out / "notes.txt").read_text() == "keep me"
+
+
+def test_non_finite_float_flags_are_refused(tmp_path):
+    bag = small_bag(tmp_path)
+    for flag, value in (("--alpha", "nan"), ("--gamma", "nan"), ("--alpha", "inf"), ("--huber-delta", "-inf"),
+                        ("--lr-final-fraction", "NaN"), ("--holdout", "nan")):
+        result = run_cli("train", bag, *TRAIN, "--steps", "5", "--out", str(tmp_path / "o"), f"{flag}={value}")
+        assert result.returncode == 2 and f"argument {flag}: must be a finite number" in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr and not (tmp_path / "o").exists()
+    result = run_cli("sweep", bag, *TRAIN, "--steps", "5", "--out", str(tmp_path / "s"), "--alpha", "0.5,nan")
+    assert result.returncode == 2 and "alpha must be a finite number" in result.stderr
+
+
+def test_a_diverging_run_stops_in_one_line_and_keeps_the_last_finite_checkpoint(tmp_path, capsys):
+    bag, out = small_bag(tmp_path), tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--alpha", "1e308", "--out", str(out)]) == 2
+    err = one_line_error(capsys)
+    assert "training diverged" in err and "no checkpoint was written" in err
+    assert not (out / "checkpoint.json").exists()
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--overwrite"]) == 0
+    capsys.readouterr()
+    saved = (out / "checkpoint.json").read_bytes()
+    assert main(["train", bag, *TRAIN, "--steps", "30", "--out", str(out), "--resume", "--alpha", "1e308"]) == 2
+    err = one_line_error(capsys)
+    assert "training diverged" in err and "the last finite checkpoint" in err and "at 10 updates" in err
+    assert (out / "checkpoint.json").read_bytes() == saved
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_batch_size_has_a_maximum_on_the_command_line_and_in_a_resumed_checkpoint(tmp_path, capsys):
+    from cq2l_ros.learners import MAX_BATCH_SIZE
+
+    bag, out = small_bag(tmp_path), tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out), "--batch-size",
+                 str(MAX_BATCH_SIZE + 1)]) == 2
+    assert f"batch_size must be <= {MAX_BATCH_SIZE}" in one_line_error(capsys)
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out)]) == 0
+    capsys.readouterr()
+    path = out / "checkpoint.json"
+    for value in (10**9, 1e9, 32.0, True):
+        obj = json.loads(path.read_text())
+        obj["training_state"]["config"]["batch_size"] = value
+        path.write_text(json.dumps(obj))
+        assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--resume"]) == 2
+        err = one_line_error(capsys)
+        assert "cannot resume" in err and "batch_size must be" in err, err
+
+
+def test_a_malformed_training_state_on_resume_is_a_one_line_error(tmp_path, capsys):
+    bag, out = small_bag(tmp_path), tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out)]) == 0
+    capsys.readouterr()
+    path = out / "checkpoint.json"
+    good = path.read_text()
+
+    def drop_optimizer(state):
+        del state["optimizers"]["A"]
+
+    def short_moment(state):
+        moment = state["optimizers"]["B"]["m"]["phi"]["__array__"]
+        moment["shape"], moment["data"] = [1], moment["data"][:1]
+
+    for breaks in (lambda s: s.pop("rng"), lambda s: s.update(updates="5"), lambda s: s.update(updates=-1),
+                   lambda s: s.update(optimizers=[]), drop_optimizer, short_moment,
+                   lambda s: s["rng"].update(state="x"), lambda s: s["rng"].update(bit_generator="MT19937"),
+                   lambda s: s.update(config=[]), lambda s: s["config"].update(learning_rates={"phi": "fast"}),
+                   lambda s: s["config"].update(mlp_hidden=5), lambda s: s["optimizers"]["A"].update(t=None)):
+        obj = json.loads(good)
+        breaks(obj["training_state"])
+        path.write_text(json.dumps(obj))
+        assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--resume"]) == 2
+        assert "cannot resume" in one_line_error(capsys)
+
+
+def test_an_unwritable_out_is_a_one_line_error_with_nothing_half_written(tmp_path, capsys, monkeypatch):
+    import errno
+    import os
+
+    bag = small_bag(tmp_path)
+    (tmp_path / "file").write_text("")
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(tmp_path / "file" / "run")]) == 2
+    assert "cannot write" in one_line_error(capsys)
+    out = tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out)]) == 0
+    capsys.readouterr()
+    saved = (out / "checkpoint.json").read_bytes()
+    real_replace = os.replace
+
+    def disk_full(src, dst):
+        if str(dst).startswith(str(out)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", disk_full)
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--resume"]) == 2
+    assert "cannot write: No space left on device" in one_line_error(capsys)
+    assert (out / "checkpoint.json").read_bytes() == saved and not list(out.rglob(".*.tmp"))
+
+
+def test_train_removes_the_temporaries_a_killed_run_left(tmp_path, capsys):
+    bag, out = small_bag(tmp_path), tmp_path / "run"
+    assert main(["train", bag, *TRAIN, "--steps", "5", "--out", str(out)]) == 0
+    capsys.readouterr()
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(gone.stdout)  # a process that has ended, as one killed by SIGTERM mid-write
+    stale = out / f".checkpoint.json.{dead}.0badc0de.tmp"
+    stale.write_text("{half")
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--resume"]) == 0
+    assert "removed 1 unfinished temporary file" in capsys.readouterr().err
+    assert not stale.exists() and not list(out.rglob(".*.tmp"))

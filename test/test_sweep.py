@@ -118,3 +118,27 @@ def test_vectorised_sweep_members_are_the_runs_made_alone(bag, tmp_path, capsys)
     assert result["vectorised_group"] >= 2 and result["updates"] == 12 and result["learner"] == "cq2l_d"
     assert "vectorised_group" not in json.loads((out / "learner-cql_mlp_seed-1" / "result.json").read_text())
     assert json.loads((member / "selection.json").read_text())["criterion"] == "fqe"
+
+
+def test_a_member_done_with_other_settings_is_refused_not_reported_as_done(bag, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    first = ["sweep", bag, "--env", "CartPole-v0", "--eval-every", "6", "--eval-episodes", "1", "--seeds", "0",
+             "--out", str(out), "--json", "--quiet"]
+    assert main([*first, "--steps", "6"]) == 0
+    capsys.readouterr()
+    before = (out / "seed-0" / "checkpoint.json").read_bytes()
+    # Other shared flags: the member is not done; refused in one line naming the setting, nothing run.
+    assert main([*first, "--steps", "12"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l sweep: error:") and "--steps 6, not 12" in err and "--overwrite" in err
+    assert "\n" not in err and (out / "seed-0" / "checkpoint.json").read_bytes() == before
+    # The same settings again: done. With --overwrite the other settings run.
+    assert main([*first, "--steps", "6"]) == 0
+    assert json.loads(capsys.readouterr().out)["skipped"] == 1
+    assert main([*first, "--steps", "12", "--overwrite"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["ok"] == 1 and summary["skipped"] == 0
+    assert json.loads((out / "seed-0" / "result.json").read_text())["updates"] == 12
+    assert Checkpoint.load(out / "seed-0" / "checkpoint.json").metadata["updates"] == 12
+    report = json.loads((out / "sweep.json").read_text())
+    assert report["members"][0]["summary"]["updates"] == 12
