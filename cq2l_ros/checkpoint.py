@@ -648,5 +648,20 @@ class GreedyPolicy:
         return values[0] if len(values) == 1 else np.mean(values, axis=0)
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
-        """Greedy action(s)."""
-        return np.argmax(self.q_values(obs), axis=-1)
+        """Greedy action(s); ``ValueError`` where a Q-value is not finite (``greedy_action``)."""
+        with np.errstate(over="ignore", invalid="ignore"):  # reported by greedy_action instead
+            q = self.q_values(obs)
+        return greedy_action(q, obs)
+
+
+def greedy_action(q_values: np.ndarray, obs: Any = None) -> int | np.ndarray:
+    """The action of the highest Q-value (along the last axis; the first on ties). ``ValueError``
+    if a Q-value is NaN or infinite: argmax would pick action 0 for NaN, silently, and an
+    infinite value says the model overflowed, not that the action is best.
+    """
+    q = np.asarray(q_values)
+    if not np.all(np.isfinite(q)):
+        seen = f" for the observation {np.asarray(obs).tolist()}" if obs is not None and np.ndim(obs) == 1 else ""
+        raise ValueError(f"the model's Q-values are not finite{seen} ({q.tolist() if q.ndim == 1 else 'a batch'}): "
+                         "no action can be chosen (a non-finite observation, or parameters too large to evaluate)")
+    return np.argmax(q, axis=-1)

@@ -86,8 +86,10 @@ def policy_actor(policy: GreedyPolicy, shots: int = 0, noise: NoiseModel | None 
     """
     if shots <= 0 and (noise is None or noise.is_ideal):
         return lambda obs: int(policy.act(obs))
+    from cq2l_ros.checkpoint import greedy_action
+
     rng = np.random.default_rng([SHOT_STREAM, seed])
-    return lambda obs: int(np.argmax(policy.q_values(obs, shots, rng, noise)))
+    return lambda obs: int(greedy_action(policy.q_values(obs, shots, rng, noise), obs))
 
 
 #: A batched policy: ``(policy index per row (R,), observations (R, D)) -> actions (R,)``.

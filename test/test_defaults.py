@@ -9,7 +9,7 @@ import pytest
 import yaml
 from rclpy.parameter import Parameter
 
-from cq2l_ros.cli import build_parser, train_config
+from cq2l_ros.cli import build_parser, finite_float, train_config
 from cq2l_ros.learners import PRESETS, LearnerConfig, make_config, settings
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
@@ -33,7 +33,7 @@ def test_cli_train_defaults_are_the_learner_config_defaults():
     flags = {a.dest: a for a in train._actions}
     for setting in settings():
         assert setting.name in flags, f"no flag for {setting.name}"
-        assert flags[setting.name].type is setting.kind
+        assert flags[setting.name].type is (finite_float if setting.kind is float else setting.kind)
         if setting.default is not None:
             assert f"(default {setting.default}" in flags[setting.name].help
         if setting.choices:

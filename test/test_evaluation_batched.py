@@ -61,3 +61,44 @@ def test_policies_played_together_return_what_each_returns_alone(env_id, episode
 def test_no_policies_or_episodes():
     assert evaluate_policies(lambda o, x: np.zeros(len(o)), "CartPole-v0", []) == []
     assert [r.returns for r in evaluate_policies(lambda o, x: np.zeros(len(o)), "CartPole-v0", [1], 0)] == [[]]
+
+
+def _overflowing_checkpoint(path):
+    """A classical model whose weights are finite but overflow on any input (Q-values NaN)."""
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.learners import Learner, make_config
+
+    checkpoint = Learner(make_config("cql_mlp")).checkpoint(include_training_state=False)
+    rng = np.random.default_rng(0)
+    for arrays in checkpoint.networks.values():
+        for value in arrays.values():
+            value[...] = 1e300 * np.sign(rng.normal(size=value.shape))
+    checkpoint.save(path)
+    return Checkpoint.load(path)
+
+
+@pytest.mark.parametrize("shots", [0, 50])
+def test_a_greedy_policy_refuses_to_act_on_non_finite_q_values(tmp_path, shots):
+    from cq2l_ros.checkpoint import GreedyPolicy
+    from cq2l_ros.evaluation import policy_actor
+    from cq2l_ros.learners import Learner, make_config
+
+    policy = GreedyPolicy(Learner(make_config()).checkpoint())
+    act = policy_actor(policy, shots)
+    assert act(np.array([0.01, 0.0, 0.02, 0.0])) in (0, 1)
+    with pytest.raises(ValueError, match="Q-values are not finite"):
+        act(np.array([np.nan, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="Q-values are not finite"):
+        policy.act(np.array([[0.0, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 0.0]]))
+    overflowing = GreedyPolicy(_overflowing_checkpoint(tmp_path / "huge.json"))
+    with pytest.raises(ValueError, match="Q-values are not finite"):
+        overflowing.act(np.array([0.01, 0.02, 0.03, 0.04]))
+
+
+def test_cq2l_evaluate_of_a_model_with_non_finite_q_values_is_a_one_line_error(tmp_path, capsys):
+    from cq2l_ros.cli import main
+
+    _overflowing_checkpoint(tmp_path / "huge.json")
+    assert main(["evaluate", str(tmp_path / "huge.json"), "--env", "CartPole-v0", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l evaluate: error:") and "Q-values are not finite" in err and "\n" not in err

@@ -99,3 +99,17 @@ def test_sigint_during_training_stops_trainer_node_cleanly(tmp_path, attempt):
     out, _ = interrupt_after(proc, proc.stdout, "trainer ready", 1.0 + 0.43 * attempt)  # well inside training
     assert proc.returncode == 0, out[-2000:]
     assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_sigint_during_cq2l_reproduce_ends_it_as_an_interrupt(tmp_path, jobs):
+    # The study runs `cq2l train` in its own process (or its workers'), which reports Ctrl-C as
+    # exit code 130: the study must end as interrupted too, not with a failed-run traceback.
+    bag = write_bag(tmp_path / "bag", make_transitions(400))
+    proc = subprocess.Popen([sys.executable, "-m", "cq2l_ros", "reproduce", "--quick", "--bag", str(bag),
+                             "--workdir", str(tmp_path / "work"), "--jobs", jobs, "--no-figures"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                            preexec_fn=default_sigint)
+    _, err = interrupt_after(proc, proc.stderr, "tune:", 2.0)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and err.strip().endswith("cq2l reproduce: interrupted")
