@@ -139,7 +139,10 @@ class LearnerConfig:
 
     def __post_init__(self) -> None:
         for setting in settings():
-            setting.check(getattr(self, setting.name))
+            value = getattr(self, setting.name)
+            if value is None and setting.default is not None:  # None means "the default" only where it is one
+                raise ValueError(f"{setting.name} must be given, got None")
+            setting.check(value)
         if type(self.schedule_steps) is not int or self.schedule_steps < 0:
             raise ValueError(f"schedule_steps must be an integer >= 0, got {self.schedule_steps!r}")
         if not isinstance(self.env_id, str):

@@ -192,3 +192,134 @@ def test_resume_applies_and_reports_settings_or_refuses_fixed_ones():
             Learner.resume(checkpoint, fixed)
     with pytest.raises(ValueError, match="alpha must be >= 0"):
         Learner.resume(checkpoint, {"alpha": -1.0})
+
+
+# ---- validation of settings, resumed training states and divergence ---------------------
+
+from hypothesis import HealthCheck, given  # noqa: E402
+from hypothesis import settings as hypothesis_settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from cq2l_ros.learners import MAX_BATCH_SIZE, DivergenceError, settings  # noqa: E402
+
+HOSTILE = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(min_value=-(10**30), max_value=10**30),
+    st.booleans(), st.none(), st.text(max_size=5), st.lists(st.integers(), max_size=3),
+    st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e308, 10**9, 1e9, 0, -1, MAX_BATCH_SIZE + 1]),
+)
+
+
+@hypothesis_settings(max_examples=300, deadline=None)
+@given(st.sampled_from([s.name for s in settings()] + ["schedule_steps", "learning_rates", "mlp_hidden",
+                                                       "double_q", "qfunction", "env_id"]), HOSTILE)
+def test_a_learner_config_takes_only_values_of_its_kind_and_range(name, value):
+    try:
+        config = LearnerConfig.from_dict({**LearnerConfig().to_dict(), name: value})
+    except ValueError:
+        return  # refused, naming the setting: never another exception
+    kept = getattr(config, name)
+    if isinstance(kept, float):
+        assert np.isfinite(kept)
+    setting = next((s for s in settings() if s.name == name), None)
+    if setting is not None and kept is not None:
+        setting.check(kept)
+        if setting.kind is int:
+            assert type(kept) is int
+    assert config.batch_size <= MAX_BATCH_SIZE
+
+
+@pytest.mark.parametrize("name,value", [("alpha", float("nan")), ("gamma", float("nan")), ("alpha", float("inf")),
+                                        ("batch_size", MAX_BATCH_SIZE + 1), ("batch_size", 1e9),
+                                        ("batch_size", 32.0), ("n_layers", 10**6), ("learning_rates", {"phi": -1.0})])
+def test_a_learner_config_refuses_non_finite_huge_and_mistyped_values(name, value):
+    with pytest.raises(ValueError, match=name):
+        make_config(**{name: value})
+
+
+def _short_run(steps: int = 4, **overrides) -> Learner:
+    from cq2l_ros.training import train_offline
+
+    learner = Learner(make_config(schedule_steps=steps, **overrides))
+    train_offline(learner, _transitions(60), steps, eval_every=0)
+    return learner
+
+
+def _transitions(n: int) -> Transitions:
+    rng = np.random.default_rng(1)
+    obs = rng.normal(0, 0.1, (n, 4))
+    terminated = np.zeros(n, dtype=bool)
+    terminated[9::10] = True
+    return Transitions(obs, rng.integers(0, 2, n), np.ones(n), obs + 0.01, terminated, np.zeros(n, dtype=bool))
+
+
+def _paths(tree, prefix=()):
+    """Every key path of nested dicts and lists (arrays are leaves)."""
+    yield prefix
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            yield from _paths(value, (*prefix, key))
+    elif isinstance(tree, list):
+        for i, value in enumerate(tree):
+            yield from _paths(value, (*prefix, i))
+
+
+@pytest.fixture(scope="module")
+def saved_state():
+    return _short_run().checkpoint()
+
+
+@hypothesis_settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_resuming_a_malformed_training_state_is_a_value_error_never_another(saved_state, data):
+    import copy
+
+    from cq2l_ros.checkpoint import Checkpoint
+
+    state = copy.deepcopy(saved_state.training_state)
+    paths = [p for p in _paths(state) if p]
+    path = data.draw(st.sampled_from(paths))
+    value = data.draw(st.one_of(HOSTILE, st.just(np.zeros(3)), st.just(np.full(1, np.nan)), st.just({})))
+    parent = state
+    for key in path[:-1]:
+        parent = parent[key]
+    if data.draw(st.booleans()) and isinstance(parent, dict):
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = value
+    checkpoint = Checkpoint(saved_state.architecture, saved_state.networks, saved_state.policy,
+                            saved_state.metadata, state, saved_state.task)
+    try:
+        learner = Learner.from_checkpoint(checkpoint)
+    except ValueError:
+        return
+    learner.checkpoint().to_json()  # accepted: it is a learner that saves (and so resumes) again
+
+
+def test_a_diverging_update_raises_before_anything_changes():
+    learner = _short_run()
+    before = {k: v.copy() for k, v in learner.networks["A"].params.items()}
+    batch = _transitions(8)
+    batch.rewards[3] = np.nan  # a loss that is no longer a number
+    updates = learner.updates
+    with pytest.raises(DivergenceError, match=f"training diverged at update {updates + 1}"):
+        learner.update(batch)
+    assert learner.updates == updates
+    assert all(np.array_equal(before[k], v) for k, v in learner.networks["A"].params.items())
+
+
+def test_a_diverging_run_keeps_its_last_finite_checkpoint(tmp_path):
+    from cq2l_ros.checkpoint import Checkpoint
+    from cq2l_ros.training import train_offline
+
+    path = tmp_path / "checkpoint.json"
+    with pytest.raises(DivergenceError, match="training diverged"):
+        train_offline(Learner(make_config(alpha=1e308, schedule_steps=20)), _transitions(60), 20, eval_every=0,
+                      checkpoint_path=path, checkpoint_every=5)
+    assert not path.exists()  # nothing non-finite was written
+    learner = Learner(make_config(schedule_steps=10))
+    train_offline(learner, _transitions(60), 10, eval_every=0, checkpoint_path=path, checkpoint_every=5)
+    saved = path.read_bytes()
+    resumed, _ = Learner.resume(Checkpoint.load(path), {"alpha": 1e308, "schedule_steps": 30})
+    with pytest.raises(DivergenceError):
+        train_offline(resumed, _transitions(60), 30, eval_every=0, checkpoint_path=path, checkpoint_every=5)
+    assert path.read_bytes() == saved and Checkpoint.load(path).metadata["updates"] == 10
