@@ -42,8 +42,10 @@ def state(k):
     return [0.01 * k, 0.1 + 0.001 * k, angle, -0.002 * k]
 
 
-def joint_state(k, stamp):
+def joint_state(k, stamp, non_finite=()):
     pos, vel, angle, rate = state(k)
+    if k in non_finite:  # a sensor's failure: NaN or an infinity in a mapped value
+        vel, rate = (float("nan"), rate) if k % 2 else (vel, float("inf"))
     fields = {"header.stamp.sec": stamp // 1_000_000_000, "header.stamp.nanosec": stamp % 1_000_000_000}
     if k == NO_POLE:
         fields.update(name=["cart"], position=[pos], velocity=[vel])
@@ -54,8 +56,10 @@ def joint_state(k, stamp):
     return new_message("sensor_msgs/msg/JointState", fields)
 
 
-def write_robot_bag(path, storage="mcap", ns="", seed=0):
-    """A robot at 50 Hz with +-2 ms jitter, its command 3-8 ms after each state, an episode counter."""
+def write_robot_bag(path, storage="mcap", ns="", seed=0, non_finite=()):
+    """A robot at 50 Hz with +-2 ms jitter, its command 3-8 ms after each state, an episode counter;
+    the states of the steps in ``non_finite`` hold a NaN or an infinity.
+    """
     rng = np.random.default_rng(seed)
     events = []
     k = 0
@@ -63,7 +67,7 @@ def write_robot_bag(path, storage="mcap", ns="", seed=0):
         events.append((T0 + k * 20 * MS - 5 * MS, "episode", new_message("std_msgs/msg/UInt32", {"data": episode})))
         for _ in range(length):
             stamp = T0 + k * 20 * MS + int(rng.integers(-2 * MS, 2 * MS))
-            events.append((stamp + 1 * MS, "joint_states", joint_state(k, stamp)))  # received 1 ms later
+            events.append((stamp + 1 * MS, "joint_states", joint_state(k, stamp, non_finite)))  # received 1 ms later
             delay = int(rng.integers(3 * MS, 8 * MS))
             value = (1.0 if k % 2 else -1.0) + float(rng.uniform(-0.1, 0.1))
             if k == BEYOND:
@@ -277,3 +281,24 @@ def test_cli_writes_a_transitions_bag_with_task_and_provenance(robot_bag, tmp_pa
         args.func(args)
     with pytest.raises(CliError, match="exists already"):
         args.func(parser.parse_args(["robot-transitions", str(robot_bag), "--mapping", str(mapping_file), "-o", str(out)]))
+
+
+def test_non_finite_sensor_values_are_dropped_and_counted_so_the_bag_always_loads(tmp_path, capsys):
+    from cq2l_ros.cli import main
+
+    bag = write_robot_bag(tmp_path / "run", non_finite=(3, 4, 40))
+    mapping = MAPPING
+    mapping_file = tmp_path / "robot.yaml"
+    mapping_file.write_text(yaml.safe_dump(mapping))
+    out = tmp_path / "transitions"
+    assert main(["robot-transitions", str(bag), "--mapping", str(mapping_file), "-o", str(out), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["skipped"]["joint_states: non-finite value"] == 3
+    contents = read_bag(out, n_actions=2)  # the package's own reader takes what it wrote
+    rows = contents.transitions.to_rows()
+    assert len(rows) == printed["transitions"] > 0 and np.all(np.isfinite(rows))
+    _, summary = read_robot_bag(bag, RobotMapping.from_dict(mapping))
+    assert "3 with NaN or infinite values" in summary.line()
+    # and it trains
+    assert main(["train", str(out), "--steps", "5", "--select", "none", "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0

@@ -3,7 +3,9 @@
 Steps, for a bag (or any time-ordered stream of ``(topic, stamp_ns, msg)``):
 
 1. Each message of an observation input is turned into its values at once; one that lacks a
-   mapped joint or element is counted (``skipped``) and ignored. With several inputs the values
+   mapped joint or element, or whose values are not all finite (a sensor's NaN or infinity),
+   is counted (``skipped``, the latter as ``<topic>: non-finite value``) and ignored, so the
+   transitions written are always ones the package's readers accept. With several inputs the values
    are synchronised (:mod:`cq2l_ros.robot.sync`, on header stamps when every input type has a
    header, else on bag times; a zero header stamp counts as none). An observation's time is
    the bag time of the latest message of its set: the moment all of it was known. All ordering
@@ -83,7 +85,17 @@ class RobotSummary:
         return (f"{self.transitions} transitions in {self.episodes} episodes from {self.observations} synchronised "
                 f"observations; {self.commands_matched} commands matched, {self.dropped} pairs dropped "
                 f"({self.no_command} without command, {self.beyond_tolerance} beyond tolerance, {self.reset} at "
-                f"resets), {self.skipped_total} messages skipped")
+                f"resets), {self.skipped_total} messages skipped"
+                + (f" ({self.non_finite_messages} with NaN or infinite values)" if self.non_finite_messages else ""))
+
+    @property
+    def non_finite_messages(self) -> int:
+        """Observation messages skipped because a mapped value was NaN or infinite."""
+        return sum(n for key, n in self.skipped.items() if key.endswith(NON_FINITE))
+
+
+#: The ``skipped`` key of an observation message with a NaN or infinite mapped value: ``<topic>: non-finite value``.
+NON_FINITE = ": non-finite value"
 
 
 def mapped_topics(mapping: RobotMapping) -> dict[str, str]:
@@ -121,6 +133,9 @@ def build_transitions(
                 values = source.values(msg)
             except SkipMessage as skip:
                 skipped[f"{topic}: {skip.key[1] if skip.key else skip.reason}"] += 1
+                continue
+            if not np.all(np.isfinite(values)):  # a bag's reader refuses such rows: never write them
+                skipped[f"{topic}{NON_FINITE}"] += 1
                 continue
             for path in source.fields:
                 found[(topic, path.text)] += 1
