@@ -101,7 +101,7 @@ def remove_stale_temporaries_in(folder: str | os.PathLike) -> int:
         return 0
     targets = set()
     for tmp in folder.glob(".*.tmp"):
-        parts = tmp.name[1:].rsplit(".", 3)  # <target>.<pid>.<hex>.tmp
-        if len(parts) == 4 and parts[1].isdigit():
-            targets.add(parts[0])
+        stem = tmp.name[1:-len(".tmp")]
+        parts = stem.rsplit(".", 2)  # <target>.<pid>.<random>, or <target>.<random> (no pid)
+        targets.add(parts[0] if len(parts) == 3 and parts[1].isdigit() else stem.rsplit(".", 1)[0])
     return sum(remove_stale_temporaries(folder / target) for target in sorted(targets))

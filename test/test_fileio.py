@@ -74,3 +74,19 @@ def test_stale_temporaries_of_killed_writers_are_removed(tmp_path):
     assert remove_stale_temporaries(target) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["checkpoint.json", live.name, other.name])
     assert remove_stale_temporaries(tmp_path / "missing" / "checkpoint.json") == 0
+
+
+def test_the_stale_temporaries_of_every_file_of_a_folder_are_removed(tmp_path):
+    from cq2l_ros.fileio import remove_stale_temporaries_in
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(gone.stdout)
+    stale = [tmp_path / f".checkpoint.json.{dead}.0badc0de.tmp", tmp_path / f".curve.csv.{dead}.12345678.tmp",
+             tmp_path / ".selected.json.k3j2h1ab.tmp"]  # a writer's pid, or none in the name
+    for path in stale:
+        path.write_text("half")
+    live = tmp_path / f".result.json.{os.getppid()}.abcdef01.tmp"  # a live writer's (the test's parent)
+    live.write_text("busy")
+    (tmp_path / "keep.tmp").write_text("not a temporary of write_atomic")
+    assert remove_stale_temporaries_in(tmp_path) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, "keep.tmp"])

@@ -454,3 +454,34 @@ def test_run_reports_only_construction_errors_as_start_up_errors():
     code, err = _run_node("spin")
     assert code == 1
     assert "run time" in err and "a run-time value error" in err and "Traceback" in err
+
+
+def test_a_diverging_trainer_stops_training_and_stays_up_with_its_last_finite_checkpoint(graph, tmp_path, monkeypatch):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    real = Learner.gradients
+
+    def diverging(self, batch):  # from update 150 on, the loss is no longer a number
+        name, grads, stats = real(self, batch)
+        if self.updates >= 150:
+            stats.td_loss = float("nan")
+        return name, grads, stats
+
+    monkeypatch.setattr(Learner, "gradients", diverging)
+    bag = write_bag(tmp_path / "bag", make_transitions(100), rows_per_message=10)
+    ckpt_dir = tmp_path / "ckpt"
+    trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=1, subscribe=False, max_updates=1000, checkpoint_every=100,
+        checkpoint_dir=str(ckpt_dir), diagnostics_period=0.1)))
+    reports = []
+    listener = graph.node("diag_listener")
+    listener.create_subscription(DiagnosticArray, "/diagnostics", lambda m: reports.extend(
+        s.message for s in m.status if "trainer" in s.name), 10)
+    assert graph.spin_until(lambda: trainer.finished, 30)
+    assert trainer.learner.updates == 150 and "training diverged at update 151" in trainer.divergence
+    assert Checkpoint.load(ckpt_dir / "checkpoint.json").metadata["updates"] == 100
+    assert graph.spin_until(lambda: reports and reports[-1].startswith("stopped: training diverged"), 5)
+    trainer.on_shutdown()  # the learner is still finite (the diverging update was refused): saved
+    assert Checkpoint.load(ckpt_dir / "checkpoint.json").metadata["updates"] == 150

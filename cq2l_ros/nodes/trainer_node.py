@@ -37,7 +37,15 @@ from cq2l_ros.data.codec import CodecError, LayoutError, check_rows, decode_mess
 from cq2l_ros.data.dataset import ReplayBuffer
 from cq2l_ros.envs import ENVS
 from cq2l_ros.fileio import remove_stale_temporaries
-from cq2l_ros.learners import PRESETS, Learner, LearnerConfig, make_config, settings, task_settings
+from cq2l_ros.learners import (
+    PRESETS,
+    DivergenceError,
+    Learner,
+    LearnerConfig,
+    make_config,
+    settings,
+    task_settings,
+)
 from cq2l_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     DIAGNOSTICS_TOPIC,
@@ -214,6 +222,7 @@ class TrainerNode(Node):
         self.rejected = 0
         self.reject_reasons: dict[str, int] = {}
         self.finished = False
+        self.divergence = ""  # why training stopped early ("" while it has not)
         self.last_saved = self.last_attempt = self.learner.updates
         self._window = {"updates": 0, "time": time.perf_counter(), "td": 0.0, "gap": 0.0, "q": 0.0}
         self.last_stats = {"td_loss": float("nan"), "conservative_gap": float("nan"), "mean_q": float("nan")}
@@ -342,15 +351,21 @@ class TrainerNode(Node):
         self._messages_at_last_slice = self.messages_received
         budget = self.slice_s if streaming else self.idle_slice_s
         while time.perf_counter() - start < budget:
-            stats = learner.update(self.dataset.sample(learner.rng, batch_size))
-            w["updates"] += 1
-            w["td"] += stats.td_loss
-            w["gap"] += stats.conservative_gap
-            w["q"] += stats.mean_q
-            if learner.updates % self.publish_every == 0:
-                self.publish_model()
-            if self.checkpoint_path is not None and learner.updates % self.checkpoint_every == 0:
-                self.save_checkpoint()
+            try:
+                stats = learner.update(self.dataset.sample(learner.rng, batch_size))
+                w["updates"] += 1
+                w["td"] += stats.td_loss
+                w["gap"] += stats.conservative_gap
+                w["q"] += stats.mean_q
+                if learner.updates % self.publish_every == 0:
+                    self.publish_model()
+                if self.checkpoint_path is not None and learner.updates % self.checkpoint_every == 0:
+                    self.save_checkpoint()
+            except DivergenceError as err:  # the node stays up: diagnostics and the model served go on
+                self.finished = True
+                self.divergence = str(err)
+                self.get_logger().error(f"{err}; training stopped, the last checkpoint written is kept")
+                break
             if self.max_updates and learner.updates >= self.max_updates:
                 self.finish()
                 break
@@ -389,6 +404,10 @@ class TrainerNode(Node):
         self.last_attempt = self.learner.updates
         try:
             self.learner.checkpoint(self._metadata()).save(self.checkpoint_path)
+        except DivergenceError:  # non-finite numbers: never written over the last finite checkpoint
+            if not self.divergence:
+                raise
+            return False
         except OSError as err:
             self.checkpoint_write_failures += 1
             self.checkpoint_error = err.strerror or str(err)
@@ -418,7 +437,9 @@ class TrainerNode(Node):
             self.last_stats = {"td_loss": w["td"] / w["updates"], "conservative_gap": w["gap"] / w["updates"],
                                "mean_q": w["q"] / w["updates"]}
         self._window = {"updates": 0, "time": now, "td": 0.0, "gap": 0.0, "q": 0.0}
-        if self.finished:
+        if self.divergence:
+            state, level = f"stopped: {self.divergence}", DiagnosticStatus.ERROR
+        elif self.finished:
             state, level = "finished", DiagnosticStatus.OK
         elif len(self.dataset) < self.min_transitions:
             state, level = f"waiting for data ({len(self.dataset)}/{self.min_transitions})", DiagnosticStatus.WARN
