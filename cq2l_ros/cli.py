@@ -6,6 +6,7 @@ Exit codes: 0 success; 2 bad input (a one-line reason on stderr); 1 anything els
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -496,7 +497,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 path.unlink()
         out.mkdir(parents=True, exist_ok=True)
         if not os.access(out, os.W_OK):  # before the first update, not at the first checkpoint
-            raise PermissionError(13, "Permission denied")
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
         result = train_offline(
             learner, data, args.steps, args.eval_every, args.eval_episodes,
             ckpt_path, args.checkpoint_every, meta, progress, args.checkpoint_every, args.candidates,

@@ -697,11 +697,14 @@ def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[s
             for record in _tune_task((unit, str(workdir))):
                 finished(record)
     elif units:
-        with ProcessPoolExecutor(jobs) as pool:
+        pool = ProcessPoolExecutor(jobs)
+        try:
             futures = [pool.submit(_tune_task, (unit, str(workdir))) for unit in units]
             for future in as_completed(futures):
                 for record in future.result():
                     finished(record)
+        finally:  # on Ctrl-C the runs not started are dropped, not run to the end before the study stops
+            pool.shutdown(wait=True, cancel_futures=True)
     return records
 
 
@@ -792,7 +795,7 @@ def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file:
                 write_atomic(digest_file, json.dumps(digests, indent=1) + "\n")
     finally:
         if jobs > 1:
-            pool.shutdown()
+            pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C the candidates not started are dropped
     return cache
 
 

@@ -76,7 +76,7 @@ def settings_difference(stored: dict[str, Any] | None, asked: dict[str, Any]) ->
     if stored == asked:
         return None
     if not isinstance(stored, dict):
-        return "settings not recorded"
+        return "settings it did not record (an older result.json)"
     if stored.get("bags") != asked["bags"]:
         return f"bags {' '.join(map(str, stored.get('bags') or []))}, not {' '.join(asked['bags'])}"
 

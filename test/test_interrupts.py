@@ -7,6 +7,7 @@ surfaces as ``SystemError("... returned a result with an exception set")`` with 
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -27,18 +28,28 @@ def default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def interrupt_after(proc: subprocess.Popen, stream, text: str, delay: float) -> tuple[str, str]:
+def interrupt_after(proc: subprocess.Popen, stream, text: str, delay: float, group: bool = False) -> tuple[str, str]:
     """Read ``stream`` until ``text`` shows (a cold compile may take a while), wait ``delay``,
-    send SIGINT and collect the output; the child never outlives the test.
+    send SIGINT and collect the output; the child never outlives the test. With ``group`` (a
+    child started in a session of its own) SIGINT goes to its whole process group, as a
+    terminal's Ctrl-C does, its workers included.
     """
     start, seen = time.monotonic(), ""
     while text not in seen and time.monotonic() - start < 600 and proc.poll() is None:
         seen += stream.read(1)
     time.sleep(delay)
-    proc.send_signal(signal.SIGINT)
+    if group:
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGINT)
     try:
         return proc.communicate(timeout=60)
     finally:
+        if group:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # the group this test started, workers included
+            except ProcessLookupError:
+                pass
         proc.kill()
 
 
@@ -109,7 +120,14 @@ def test_sigint_during_cq2l_reproduce_ends_it_as_an_interrupt(tmp_path, jobs):
     proc = subprocess.Popen([sys.executable, "-m", "cq2l_ros", "reproduce", "--quick", "--bag", str(bag),
                              "--workdir", str(tmp_path / "work"), "--jobs", jobs, "--no-figures"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
-                            preexec_fn=default_sigint)
-    _, err = interrupt_after(proc, proc.stderr, "tune:", 2.0)
+                            preexec_fn=default_sigint, start_new_session=True)
+    # Ctrl-C reaches the workers too; the runs not started yet are dropped, not run to the end first.
+    # Sent once the first run is done: the kernels are compiled by then (a KeyboardInterrupt that
+    # lands in llvmlite's finalizers while numba compiles is swallowed there, "Exception ignored").
+    _, err = interrupt_after(proc, proc.stderr, "[1/8]", 0.5, group=True)
     assert proc.returncode == 130, err[-2000:]
-    assert "Traceback" not in err and err.strip().endswith("cq2l reproduce: interrupted")
+    # (A worker stopped inside numba's compiler may print llvmlite's "Exception ignored" note.)
+    assert "RuntimeError" not in err and "failed (exit code" not in err, err[-2000:]
+    assert err.strip().endswith("cq2l reproduce: interrupted")
+    # Of the part's 8 runs only the first, and at most one more per worker, ended; the others never started.
+    assert len(list((tmp_path / "work").glob("**/run.json"))) <= 1 + 2 * int(jobs)

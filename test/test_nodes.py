@@ -350,7 +350,7 @@ def test_a_wrong_typed_parameter_is_a_one_line_error_with_exit_2(graph, tmp_path
     assert result.stderr.strip() == "error: parameter bags: must be a list of strings (e.g. ['a', 'b']), got 'run.mcap' " \
         "(a string)"
     for values, reason in (({"seed": "abc"}, "parameter seed: must be an integer, got 'abc'"),
-                           ({"batch_size": 0}, "parameter batch_size: must be >= 1, got 0"),
+                           ({"batch_size": 0}, "parameter batch_size: must be >= 1 and <= 4096, got 0"),
                            ({"gamma": 1}, "parameter gamma: must be a floating-point number")):
         with pytest.raises(ValueError, match=reason.replace("(", r"\(")):
             TrainerNode(context=graph.context, parameter_overrides=params(**values))
