@@ -451,6 +451,8 @@ def _cq2l_json(argv: list[str]) -> dict[str, Any]:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = main([*argv, "--json", "--quiet"])
+    if code == 130:  # Ctrl-C, which main reported as its exit code: still an interrupt here
+        raise KeyboardInterrupt
     if code != 0:
         raise RuntimeError(f"cq2l {' '.join(argv[:3])} ... failed (exit code {code})")
     return json.loads(out.getvalue())
@@ -491,8 +493,9 @@ def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
 def _train_cq2l(run: RunSpec, out: Path) -> float:
     """Train one run with ``cq2l train``; its update time (evaluations excluded)."""
     common, own = train_flags(run)
+    # A run without run.json was interrupted: its folder is the study's to start again.
     summary = _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair),
-                          "--out", str(out)])
+                          "--out", str(out), "--overwrite"])
     return float(summary.get("train_seconds", float("nan")))
 
 
@@ -694,11 +697,14 @@ def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[s
             for record in _tune_task((unit, str(workdir))):
                 finished(record)
     elif units:
-        with ProcessPoolExecutor(jobs) as pool:
+        pool = ProcessPoolExecutor(jobs)
+        try:
             futures = [pool.submit(_tune_task, (unit, str(workdir))) for unit in units]
             for future in as_completed(futures):
                 for record in future.result():
                     finished(record)
+        finally:  # on Ctrl-C the runs not started are dropped, not run to the end before the study stops
+            pool.shutdown(wait=True, cancel_futures=True)
     return records
 
 
@@ -789,7 +795,7 @@ def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file:
                 write_atomic(digest_file, json.dumps(digests, indent=1) + "\n")
     finally:
         if jobs > 1:
-            pool.shutdown()
+            pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C the candidates not started are dropped
     return cache
 
 
@@ -1472,6 +1478,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-vectorise", action="store_true", help="train every run alone (default: circuits of one "
                    "shape train as vectorised groups, as cq2l sweep --vectorise)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the results from the finished parts")
+    p.add_argument("--replace-results", action="store_true", help="write OUT even when it reports parts that the "
+                   "new results would not (default: refused, so results are never replaced by fewer parts)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_reproduce)
     return p
@@ -1545,6 +1553,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(rows, indent=2))
         return 0
+    finished = finished_parts(workdir)
+    # What the results will report (the quick run: its own parts; else every finished part).
+    planned = [p.name for p in parts] if args.quick else sorted({*finished, *([] if args.report_only else
+                                                                                [p.name for p in parts])})
+    unfinished = [name for name in planned if name not in finished]
+    if args.report_only and (not planned or unfinished):
+        return _bad(f"nothing to report: {'part ' + unfinished[0] + ' is not' if unfinished else 'no part is'} "
+                    f"finished under {workdir / 'parts'} (run the parts first, or pass the --workdir that holds them)")
+    lost = parts_lost(out, planned)  # checked before any part runs: hours of training never end in a refusal
+    if lost and not args.replace_results:
+        return _bad(f"{out} reports {len(lost)} part(s) that the new results would not ({', '.join(lost[:3])}): "
+                    f"pass --replace-results to replace them, or choose another --out")
     started = time.perf_counter()
     if not args.report_only:
         for i, part in enumerate(parts, 1):
@@ -1559,6 +1579,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             f"{result['wall_seconds']:.0f}s")
     print(json.dumps(result, indent=2) if args.json else text)
     return 0
+
+
+def parts_lost(out: Path, parts: Sequence[str]) -> list[str]:
+    """The parts that the results in ``out`` (its ``parts.json``) report and ``parts`` do not:
+    what writing the results of ``parts`` there would drop. ``[]`` for a new folder.
+    """
+    try:
+        manifests = json.loads((out / "parts.json").read_text())
+        reported = [m["part"] for m in manifests]
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, TypeError, KeyError):  # unreadable: whatever it held would be replaced
+        return [str(out / "parts.json")]
+    return [name for name in reported if name not in set(parts)]
 
 
 def _bad(message: str) -> int:

@@ -17,13 +17,14 @@ import importlib
 import json
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cq2l_ros.checkpoint import Checkpoint
-from cq2l_ros.export.qasm import ExportError, _program_paths, circuit_qasm, sidecar, sidecar_path
+from cq2l_ros.export.qasm import ExportError, circuit_qasm, output_paths, sidecar, sidecar_path
 from cq2l_ros.fileio import write_atomic
 from cq2l_ros.qfunctions import QuantumQ
 
@@ -305,10 +306,12 @@ def parameter_table(qfunction: QuantumQ) -> list[dict[str, Any]]:
 
 def export_device(checkpoint: Checkpoint, path: str | os.PathLike, backend_name: str, obs: np.ndarray | None = None,
                   seed: int = TRANSPILE_SEED, optimization_level: int = OPTIMIZATION_LEVEL,
-                  target_se: float = TARGET_SE) -> tuple[list[Path], dict[str, Any]]:
+                  target_se: float = TARGET_SE,
+                  inputs: Sequence[str | os.PathLike] = ()) -> tuple[list[Path], dict[str, Any]]:
     """``export_qasm``'s programs transpiled for ``backend_name``, written as OpenQASM 3 (the
     observation stays ``input``s, physical qubits ``$k``), and the sidecar with a ``device``
-    section; returns the paths written and the per-network transpile reports.
+    section; returns the paths written and the per-network transpile reports. Like
+    ``export_qasm``, it refuses (before writing) files that would replace one of ``inputs``.
     """
     if checkpoint.architecture.get("kind") != "quantum":
         raise ExportError(f"only quantum circuits export to OpenQASM; this checkpoint holds a "
@@ -327,7 +330,7 @@ def export_device(checkpoint: Checkpoint, path: str | os.PathLike, backend_name:
                           f"{first.circuit.n_qubits}")
     path = Path(path)
 
-    programs = _program_paths(path, list(members))
+    programs = output_paths(path, list(members), inputs)
     side = sidecar(checkpoint, members, programs, obs)
     env_id = checkpoint.metadata.get("env_id", "?")
     n = first.circuit.n_qubits
