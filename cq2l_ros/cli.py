@@ -75,38 +75,11 @@ def task_from_args(args: argparse.Namespace, metadata: dict[str, Any] | None = N
 
 def cmd_collect(args: argparse.Namespace) -> int:
     """`cq2l collect`: make a dataset bag, stamped with the wall-clock time of each transition."""
-    from cq2l_ros.behavior import collect
-    from cq2l_ros.data.bags import write_bag
-    from cq2l_ros.protocol import check_collection_seed
+    from cq2l_ros.app.collect import CollectRequest, collect
 
-    out = Path(args.out or f"{args.env.split('-')[0].lower()}_{args.policy}_{args.steps}")
-    if out.exists():
-        raise CliError(f"{out} exists already; choose another --out")
-    if args.steps < 1:
-        raise CliError("--steps must be >= 1")
-    try:
-        check_collection_seed(args.seed)
-    except ValueError as err:
-        raise CliError(f"--seed: {err}") from None
-    policy = args.policy
-    if policy == "checkpoint":
-        if not args.checkpoint:
-            raise CliError("--policy checkpoint needs --checkpoint PATH")
-        policy = f"checkpoint:{args.checkpoint}"
-    bar = Progress(f"collect {args.env}", args.steps, not args.quiet)
-    try:
-        made = collect(args.env, args.steps, policy, args.seed, args.epsilon, lambda s, n: bar.update(s))
-    except ValueError as err:  # includes CheckpointError
-        raise CliError(str(err)) from None
-    meta = made.metadata
-    write_bag(out, made.transitions, args.storage, meta, args.rows_per_message, made.times_ns)
-    if args.save_agent and made.expert is not None:
-        made.expert.save(args.save_agent)
-        meta["agent"] = str(args.save_agent)
-    meta["path"] = str(out)
-    meta["storage"] = args.storage
-    _emit(args, meta, f"wrote {out}: {len(made.transitions)} transitions, {meta['episodes']} episodes, "
-          f"mean return {meta['mean_return']:.1f}, max {meta['max_return']:.0f}")
+    result = collect(CollectRequest(args.env, args.steps, args.policy, args.checkpoint, args.epsilon, args.seed,
+                                    args.save_agent, args.storage, args.rows_per_message, args.out, args.quiet))
+    _emit(args, result.metadata, result.text)
     return 0
 
 
@@ -165,6 +138,21 @@ def cmd_info(args: argparse.Namespace) -> int:
 # ---- train --------------------------------------------------------------------------
 
 
+def finite_float(text: str) -> float:
+    """The argparse type of every float flag: a finite number (``nan`` would pass every range
+    check, since it compares false, and ``inf`` is no setting's value).
+    """
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def _add_learner_flags(parser: argparse.ArgumentParser) -> None:
     """One flag per ``LearnerConfig`` setting: help, choices and default from its field."""
     from cq2l_ros.learners import PRESETS, settings
@@ -175,7 +163,8 @@ def _add_learner_flags(parser: argparse.ArgumentParser) -> None:
             by_preset = [f"{name} {preset[setting.name]}" for name, preset in PRESETS.items() if setting.name in preset]
             help_text += f" (default {setting.default}" + (f"; {', '.join(by_preset)}" if by_preset else "") + ")"
         # No argparse default: a flag not given means the learner's default, or on --resume the checkpoint's.
-        parser.add_argument(setting.option, dest=setting.name, type=setting.kind, choices=setting.choices or None,
+        kind = finite_float if setting.kind is float else setting.kind
+        parser.add_argument(setting.option, dest=setting.name, type=kind, choices=setting.choices or None,
                             help=help_text)
 
 
@@ -215,9 +204,10 @@ def train_request(args: argparse.Namespace) -> TrainRequest:
     from cq2l_ros.app.train import TrainRequest
 
     given = {name: value for name, value in learner_overrides(args).items() if value is not None}
-    return TrainRequest(dataset_request(args), str(args.out), args.learner, args.steps, given, args.eval_every,
-                        args.eval_episodes, args.checkpoint_every, args.select, args.holdout, args.candidates,
-                        args.resume, args.quiet)
+    return TrainRequest(dataset_request(args), out=str(args.out), learner=args.learner, steps=args.steps,
+                        settings=given, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                        checkpoint_every=args.checkpoint_every, select=args.select, holdout=args.holdout,
+                        candidates=args.candidates, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)
 
 
 def train_config(args: argparse.Namespace, env_id: str) -> LearnerConfig:
@@ -318,8 +308,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out} is a file, not a folder")
     try:
         results = run_sweep(members, [str(b) for b in args.bags], common, out, args.jobs, on_result, args.ray,
-                            args.vectorise)
-    except RuntimeError as err:
+                            args.vectorise, args.overwrite)
+    except (RuntimeError, ValueError) as err:  # includes SweepSettingsError
         raise CliError(str(err)) from None
     counts = {s: sum(r.status == s for r in results) for s in ("ok", "skipped", "failed")}
     summary = {"members": len(results), **counts, "out": str(out), "report": str(out / "sweep.json"),
@@ -335,62 +325,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """`cq2l evaluate`: greedy episodes of a checkpoint."""
-    from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
-    from cq2l_ros.evaluation import evaluate_policy, policy_actor
-    from cq2l_ros.quantum.density import NoiseError, parse_noise
+    from cq2l_ros.app.evaluate import EvaluateRequest, evaluate
 
-    try:
-        checkpoint = Checkpoint.load(args.checkpoint)
-    except CheckpointError as err:
-        raise CliError(str(err)) from None
-    task = checkpoint.task
-    env_id = args.env or (task.gym_env_id if task is not None else None) or checkpoint.metadata.get("env_id")
-    if env_id not in ENVS:
-        name = task.name if task is not None else env_id
-        raise CliError(f"{args.checkpoint}: the task {name!r} has no gym environment; cq2l evaluate plays gym tasks "
-                       f"only ({', '.join(ENVS)}: pass --env for one that fits the model)")
-    policy = GreedyPolicy(checkpoint)
-    if policy.obs_dim != ENVS[env_id].obs_dim or policy.n_actions != ENVS[env_id].n_actions:
-        raise CliError(f"{args.checkpoint}: model ({policy.obs_dim} inputs, {policy.n_actions} actions) does not fit {env_id}")
-    if args.shots < 0:
-        raise CliError("--shots must be >= 0")
-    try:
-        noise = parse_noise(args.noise) if args.noise else None
-    except NoiseError as err:
-        raise CliError(str(err)) from None
-    if noise is not None and checkpoint.architecture.get("kind") != "quantum":
-        raise CliError(f"--noise needs a quantum model; {args.checkpoint} holds a {checkpoint.architecture.get('kind')!r} one")
-    circuits = _q_backend(args, checkpoint, noise)
-    try:
-        result = evaluate_policy(policy_actor(policy, args.shots, noise, args.seed, circuits), env_id, args.episodes,
-                                 args.seed, args.split)
-    except ValueError as err:  # episode count or seed outside the protocol's bounds
-        raise CliError(str(err)) from None
-    data = {"env_id": env_id, "split": args.split, "seed": args.seed, "episodes": args.episodes,
-            "mean_return": result.mean, "std_return": result.std, "returns": result.returns}
-    data.update(shots=args.shots, noise=noise.as_dict() if noise is not None else None)
-    if circuits is not None:
-        data.update(backend=str(circuits.spec), transpile=circuits.reports)
-    _emit(args, data, f"{env_id}: mean return {result.mean:.1f} +- {result.std:.1f} over {args.episodes} "
-          f"{args.split} episodes (seed {args.seed})")
+    result = evaluate(EvaluateRequest(args.checkpoint, args.env, args.episodes, args.shots, args.noise, args.backend,
+                                      args.seed, args.split))
+    _emit(args, result.data, result.text)
     return 0
-
-
-def _q_backend(args: argparse.Namespace, checkpoint: Checkpoint, noise: Any):
-    """The Qiskit primitive ``--backend`` names (None for the package's statevector)."""
-    from cq2l_ros.export.device import DeviceError
-    from cq2l_ros.export.primitives import PrimitiveQValues, parse_backend
-
-    try:
-        spec = parse_backend(args.backend)
-        if spec is None:
-            return None
-        if noise is not None:
-            raise CliError(f"--noise is the package's density-matrix model; --backend {args.backend} brings its own "
-                           "(a device's calibration, or none for aer)")
-        return PrimitiveQValues(checkpoint, spec, args.shots, args.seed)
-    except DeviceError as err:
-        raise CliError(str(err)) from None
 
 
 def _member_checkpoint(path_text: str) -> Checkpoint:
@@ -411,6 +351,7 @@ def _member_checkpoint(path_text: str) -> Checkpoint:
 def cmd_ensemble(args: argparse.Namespace) -> int:
     """`cq2l ensemble`: one model serving the mean Q-values of several checkpoints of one task."""
     from cq2l_ros.checkpoint import CheckpointError, ensemble_checkpoint
+    from cq2l_ros.fileio import overwritten_input
 
     if len(args.checkpoints) < 2:
         raise CliError(f"an ensemble needs at least 2 checkpoints, got {len(args.checkpoints)}")
@@ -422,6 +363,9 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise CliError(f"--out {out} is a folder, not a file")
+    clash = overwritten_input([out], [Path(p) / "checkpoint.json" if Path(p).is_dir() else p for p in args.checkpoints])
+    if clash is not None:
+        raise CliError(f"--out {out} would replace the member {clash[1]}: choose another file")
     try:
         combined.save(out)
     except OSError as err:
@@ -444,32 +388,15 @@ def _parse_obs(text: str) -> list[float]:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """`cq2l export`: OpenQASM 3 programs of a checkpoint's policy circuits plus a sidecar JSON."""
-    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-    from cq2l_ros.export.qasm import ExportError, export_qasm
+    from cq2l_ros.app.export import ExportRequest, export
 
     obs = None if args.obs is None else _parse_obs(args.obs)
-    reports: dict[str, Any] = {}
-    try:
-        checkpoint = Checkpoint.load(args.checkpoint)
-        if args.backend is None:
-            written = export_qasm(checkpoint, args.qasm, obs)
-        else:
-            from cq2l_ros.export.device import export_device
-
-            written, reports = export_device(checkpoint, args.qasm, args.backend, obs, args.transpile_seed,
-                                             args.optimization_level, args.target_se)
-    except (CheckpointError, ExportError) as err:
-        raise CliError(str(err)) from None
-    except OSError as err:
-        raise CliError(f"{args.qasm}: cannot write: {err.strerror or err}") from None
-    lines = ["wrote " + ", ".join(str(p) for p in written)]
-    lines += [f"{name} on {r['backend']}: depth {r['logical_depth']} -> {r['depth']}, two-qubit gates "
-              f"{r['logical_two_qubit_gates']} -> {r['two_qubit_gates']}, estimated fidelity {r['estimated_fidelity']:.3f}"
-              for name, r in reports.items()]
-    data: dict[str, Any] = {"written": [str(p) for p in written]}
-    if reports:
-        data["transpile"] = reports
-    _emit(args, data, "\n".join(lines))
+    result = export(ExportRequest(args.checkpoint, args.qasm, obs, args.backend, args.optimization_level,
+                                  args.transpile_seed, args.target_se))
+    data: dict[str, Any] = {"written": [str(p) for p in result.written]}
+    if result.reports:
+        data["transpile"] = result.reports
+    _emit(args, data, result.text)
     return 0
 
 
@@ -536,7 +463,11 @@ def cmd_export_minari(args: argparse.Namespace) -> int:
 
 def _add_interchange_parsers(sub: Any) -> None:
     """The subcommands of this block (export, import-minari, export-minari)."""
+    from cq2l_ros.app.export import ExportRequest
     from cq2l_ros.data.minari_io import DEFAULT_AUTHOR, DEFAULT_AUTHOR_EMAIL, DEFAULT_CODE_PERMALINK
+
+    def export_default(name: str) -> Any:
+        return _field_default(ExportRequest, name)
 
     p = sub.add_parser("export", help="write a checkpoint's policy circuits as OpenQASM 3 (plus a sidecar JSON)",
                        description="One OpenQASM 3 program per policy network (FILE, or FILE's stem.<network>.qasm "
@@ -551,10 +482,12 @@ def _add_interchange_parsers(sub: Any) -> None:
                    "preset pass manager) and add its report, shots and parameter table to the sidecar: fake_sherbrooke "
                    "and the other fake backends of qiskit-ibm-runtime (offline), or any BackendV2 as "
                    "package.module:attribute (default: the logical circuits)")
-    p.add_argument("--optimization-level", type=int, choices=[0, 1, 2, 3], default=2,
+    p.add_argument("--optimization-level", type=int, choices=[0, 1, 2, 3], default=export_default("optimization_level"),
                    help="preset pass manager level with --backend (default 2)")
-    p.add_argument("--transpile-seed", type=int, default=0, help="seed of layout and routing with --backend (default 0)")
-    p.add_argument("--target-se", type=float, default=0.01, help="with --backend: the sidecar's shots per circuit give "
+    p.add_argument("--transpile-seed", type=int, default=export_default("transpile_seed"),
+                   help="seed of layout and routing with --backend (default 0)")
+    p.add_argument("--target-se", type=float, default=export_default("target_se"),
+                   help="with --backend: the sidecar's shots per circuit give "
                    "each network's Q-values this standard error (default 0.01)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export)
@@ -618,6 +551,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def _field_default(request: type, name: str) -> Any:
+    """The default of a request's field: the one place a flag's default is written."""
+    import dataclasses
+
+    return next(f.default for f in dataclasses.fields(request) if f.name == name)
+
+
 def _steps_default_text() -> str:
     """How ``--steps`` defaults: the config's ``max_updates`` of each environment, else 20000."""
     from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, env_config_settings
@@ -629,7 +569,20 @@ def _steps_default_text() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every subcommand."""
+    """The argument parser of every subcommand (each default is its request's, ``cq2l_ros.app``)."""
+    from cq2l_ros.app.collect import CollectRequest
+    from cq2l_ros.app.evaluate import EvaluateRequest
+    from cq2l_ros.app.train import TrainRequest
+
+    def collect_default(name: str) -> Any:
+        return _field_default(CollectRequest, name)
+
+    def train_default(name: str) -> Any:
+        return _field_default(TrainRequest, name)
+
+    def evaluate_default(name: str) -> Any:
+        return _field_default(EvaluateRequest, name)
+
     parser = argparse.ArgumentParser(
         prog="cq2l", description="Offline CQ2L (conservative quantum Q-learning) for ROS 2: "
         "collect datasets, train, evaluate, benchmark.",
@@ -638,18 +591,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="make an offline dataset bag with the behaviour agent or a random policy")
     _env_arg(p)
-    p.add_argument("--steps", type=int, default=100_000, help="environment steps (default 100000)")
-    p.add_argument("--policy", choices=["dqn", "random", "energy", "checkpoint"], default="dqn",
+    p.add_argument("--steps", type=int, default=collect_default("steps"), help="environment steps (default 100000)")
+    p.add_argument("--policy", choices=["dqn", "random", "energy", "checkpoint"], default=collect_default("policy"),
                    help="behaviour: dqn (trained online), random, energy (MountainCar heuristic), "
                    "checkpoint (an expert: --checkpoint, epsilon-greedy) (default dqn)")
     p.add_argument("--checkpoint", help="the expert's checkpoint for --policy checkpoint")
-    p.add_argument("--epsilon", type=float, default=0.3, help="constant epsilon of the DQN agent (default 0.3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the agent and the environment, a data-collection "
+    p.add_argument("--epsilon", type=finite_float, default=collect_default("epsilon"),
+                   help="constant epsilon of the DQN agent (default 0.3)")
+    p.add_argument("--seed", type=int, default=collect_default("seed"),
+                   help="seed of the agent and the environment, a data-collection "
                    "seed of the protocol (default 0)")
     p.add_argument("--save-agent", metavar="PATH", help="with --policy dqn: write the best snapshot of the behaviour "
                    "agent (the expert of --policy checkpoint) to PATH")
-    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default mcap)")
-    p.add_argument("--rows-per-message", type=int, default=1, help="transitions per message (default 1)")
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default=collect_default("storage"),
+                   help="rosbag2 storage (default mcap)")
+    p.add_argument("--rows-per-message", type=int, default=collect_default("rows_per_message"),
+                   help="transitions per message (default 1)")
     p.add_argument("--out", help="bag directory to create (default derived from env, policy, steps)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -667,30 +624,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="total updates; a linear schedule ends here (default: "
                    f"{_steps_default_text()}; on --resume the checkpoint's)")
     _add_learner_flags(p)
-    p.add_argument("--eval-every", type=int, default=1000, help="updates between evaluations on validation "
+    p.add_argument("--eval-every", type=int, default=train_default("eval_every"),
+                   help="updates between evaluations on validation "
                    "episodes (default 1000)")
-    p.add_argument("--eval-episodes", type=int, default=10, help="greedy validation episodes per evaluation "
+    p.add_argument("--eval-episodes", type=int, default=train_default("eval_episodes"),
+                   help="greedy validation episodes per evaluation "
                    "(default 10)")
-    p.add_argument("--checkpoint-every", type=int, default=1000, help="updates between checkpoints; each is also "
+    p.add_argument("--checkpoint-every", type=int, default=train_default("checkpoint_every"),
+                   help="updates between checkpoints; each is also "
                    "a candidate for --select (default 1000)")
-    p.add_argument("--select", choices=["fqe", "td", "none"], default="fqe",
+    p.add_argument("--select", choices=["fqe", "td", "none"], default=train_default("select"),
                    help="offline choice among the candidate policies, on held-out episodes of the data (never the "
                    "environment): fqe (fitted Q evaluation), td (held-out TD error) or none; writes "
                    "OUT/selected.json, OUT/selection.json and OUT/candidates/ (default fqe)")
-    p.add_argument("--holdout", type=float, default=HOLDOUT_FRACTION,
+    p.add_argument("--holdout", type=finite_float, default=train_default("holdout"),
                    help=f"share of the dataset's episodes held out for --select, the same for every run "
                    f"(default {HOLDOUT_FRACTION})")
-    p.add_argument("--candidates", type=int, default=5, help="candidate policies kept for --select: the final one "
+    p.add_argument("--candidates", type=int, default=train_default("candidates"),
+                   help="candidate policies kept for --select: the final one "
                    "and the latest checkpoints before it (default 5)")
-    p.add_argument("--out", default="runs/train", help="folder for checkpoint.json and curve.csv (default runs/train)")
+    p.add_argument("--out", default=train_default("out"), help="folder for checkpoint.json and curve.csv (default runs/train)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json if it exists")
+    p.add_argument("--overwrite", action="store_true", help="start a new run in an OUT that holds files (refused "
+                   "otherwise), removing the files of the run there (checkpoint.json, curve.csv, selected.json, "
+                   "selection.json, result.json, candidates/checkpoint_<updates>.json) and nothing else; with "
+                   "--resume, only when OUT has no checkpoint to resume")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="a grid of train runs (seeds x settings x learners) on a local process pool",
                        description="Every combination of the values given runs as one `cq2l train` in a process of its "
-                       "own, written to OUT/<member>/; members already done are skipped, so re-running resumes.")
+                       "own, written to OUT/<member>/; members already done with the same settings are skipped, so re-running "
+                       "resumes (one done with other settings is refused, or with --overwrite run again).")
     _add_dataset_args(p)
     p.add_argument("--learner", action=_SweepAxis, help="comma-separated learners (default cq2l)")
     p.add_argument("--seeds", dest="seed", action=_SweepAxis,
@@ -712,6 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the members as Ray tasks: alone, on a local Ray instance of --jobs CPUs; with an address "
                    "(auto, ray://head:10001), on that cluster (needs Ray installed and shared storage for bags and --out)")
     p.add_argument("--out", default="runs/sweep", help="folder of the member folders and sweep.json (default runs/sweep)")
+    p.add_argument("--overwrite", action="store_true", help="run again the members done before with other settings "
+                   "(other bags or shared flags such as --steps), which are refused otherwise")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_sweep)
@@ -719,21 +687,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="greedy episodes of a checkpoint in its environment")
     p.add_argument("checkpoint", help="checkpoint JSON file")
     _env_arg(p, None)
-    p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
-    p.add_argument("--shots", type=int, default=0, help="measurements per circuit and decision: each action's Q-value "
+    p.add_argument("--episodes", type=int, default=evaluate_default("episodes"), help="episodes (default 10)")
+    p.add_argument("--shots", type=int, default=evaluate_default("shots"),
+                   help="measurements per circuit and decision: each action's Q-value "
                    "is estimated from them as on a QPU (default 0: exact expectations)")
     p.add_argument("--noise", help="noise model of the circuits (density-matrix simulation, quantum models only): "
                    "rates depol1 (after each one-qubit gate), depol2 (after each CZ), damping (amplitude damping after "
                    "each gate), readout (bit-flip probability), e.g. depol1=0.001,depol2=0.01,damping=0.001,readout=0.02, "
                    "or a JSON/YAML file of them; depol1/depol2 are depolarizing parameters as in Qiskit Aer's "
                    "depolarizing_error (default: none)")
-    p.add_argument("--backend", default="statevector", help="what runs the circuits: statevector (the package's own "
+    p.add_argument("--backend", default=evaluate_default("backend"),
+                   help="what runs the circuits: statevector (the package's own "
                    "simulation, default), qiskit:NAME (Qiskit Aer's EstimatorV2; --shots N is its precision 1/sqrt(N)) or "
                    "qiskit-sampler:NAME (SamplerV2, N shots read out), NAME aer (noiseless) or a device whose calibration "
                    "gives the noise and whose coupling map the circuits are routed to: fake_sherbrooke and the other fake "
                    "backends of qiskit-ibm-runtime, or any BackendV2 as package.module:attribute")
-    p.add_argument("--seed", type=int, default=0, help="run seed whose episodes to play (default 0)")
-    p.add_argument("--split", choices=["validation", "test"], default="validation",
+    p.add_argument("--seed", type=int, default=evaluate_default("seed"), help="run seed whose episodes to play (default 0)")
+    p.add_argument("--split", choices=["validation", "test"], default=evaluate_default("split"),
                    help="which episodes: validation (may guide any choice) or test (for reported figures only, "
                    "looked at by nothing that chooses) (default validation)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

@@ -162,3 +162,40 @@ def read_text_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the 
     except UnicodeDecodeError as err:
         raise InputFileError(f"{os.fspath(path)}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset "
                              f"{err.start}); {what} must be UTF-8 text") from None
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` name one file: equal after resolving symlinks and ``..``, or,
+    when both exist, one inode (a hard link).
+    """
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet)
+        return False
+
+
+def overwritten_input(outputs: list[Path], inputs: list[str | os.PathLike]) -> tuple[Path, Path] | None:
+    """The first ``(output, input)`` pair where writing ``output`` would replace ``input``, else ``None``."""
+    for output in outputs:
+        for source in inputs:
+            if same_file(output, source):
+                return output, Path(source)
+    return None
+
+
+def remove_stale_temporaries_in(folder: str | os.PathLike) -> int:
+    """``remove_stale_temporaries`` for every file of ``folder``: the temporaries that killed
+    ``write_atomic`` calls left there, whatever file they were for; how many were removed.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    targets = set()
+    for tmp in folder.glob(".*.tmp"):
+        stem = tmp.name[1:-len(".tmp")]
+        parts = stem.rsplit(".", 2)  # <target>.<pid>.<random>, or <target>.<random> (no pid)
+        targets.add(parts[0] if len(parts) == 3 and parts[1].isdigit() else stem.rsplit(".", 1)[0])
+    return sum(remove_stale_temporaries(folder / target) for target in sorted(targets))

@@ -22,9 +22,7 @@ interval includes the uncertainty of both ends of the scale.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
-import io
 import json
 import math
 import sys
@@ -157,16 +155,9 @@ def config_train_flags(env_id: str) -> list[str]:
     return flags
 
 
-def _cq2l(argv: list[str]) -> dict[str, Any]:
-    """Run one ``cq2l`` subcommand in this process with ``--json``; its JSON answer."""
-    from cq2l_ros.cli import main
-
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        code = main([*argv, "--json", "--quiet"])
-    if code != 0:
-        raise RuntimeError(f"cq2l {' '.join(argv)} failed (exit code {code})")
-    return json.loads(out.getvalue())
+def _as_json(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` as its ``--json`` answer reads back (paths and other values as strings)."""
+    return json.loads(json.dumps(data, default=str))
 
 
 def prepare_policy(plan: EnvPlan, workdir: Path, extra_train_flags: list[str] | None = None,
@@ -176,6 +167,10 @@ def prepare_policy(plan: EnvPlan, workdir: Path, extra_train_flags: list[str] | 
     ``--select fqe``. Work already done under ``workdir`` is reused. Returns where the
     checkpoint is and how it was made.
     """
+    from cq2l_ros.app.collect import CollectRequest, collect
+    from cq2l_ros.app.inprocess import run_quietly
+    from cq2l_ros.app.train import option_pairs, request_from_options, train
+
     steps = collect_steps or plan.collect_steps
     data = plan.data
     collected = None
@@ -184,8 +179,9 @@ def prepare_policy(plan: EnvPlan, workdir: Path, extra_train_flags: list[str] | 
         if not bag.exists():
             log(f"collecting {bag.name} ...")
             start = time.perf_counter()
-            collected = _cq2l(["collect", "--env", plan.env_id, "--policy", plan.collect_policy, "--steps", str(steps),
-                               "--seed", str(plan.collect_seed), "--out", str(bag)])
+            made = run_quietly("collect", collect, CollectRequest(env=plan.env_id, steps=steps, policy=plan.collect_policy,
+                                                                  seed=plan.collect_seed, out=str(bag), quiet=True))
+            collected = _as_json(made.metadata)
             collected["seconds"] = round(time.perf_counter() - start, 1)
             (workdir / f"{bag.name}.json").write_text(json.dumps(collected, indent=2) + "\n")
         elif (workdir / f"{bag.name}.json").exists():
@@ -199,7 +195,9 @@ def prepare_policy(plan: EnvPlan, workdir: Path, extra_train_flags: list[str] | 
     else:
         log(f"training on {plan.env_id}: cq2l train {data} {' '.join(flags)} --select fqe")
         start = time.perf_counter()
-        summary = _cq2l(["train", data, *flags, "--select", "fqe", "--out", str(run)])
+        request = request_from_options([data], [*option_pairs(flags), ("--select", "fqe")], str(run),
+                                       overwrite=True, quiet=True)  # the flags changed: a new run
+        summary = _as_json(run_quietly("train", train, request).summary)
         summary["flags"] = flags
         summary["seconds"] = round(time.perf_counter() - start, 1)
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")

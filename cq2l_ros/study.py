@@ -39,7 +39,6 @@ criterion against the test return), figures (matplotlib, optional) and a README.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import io
 import json
@@ -52,10 +51,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cq2l_ros import protocol
 from cq2l_ros.fileio import write_atomic
+
+if TYPE_CHECKING:
+    from cq2l_ros.app.train import TrainRequest
 
 #: Training seeds of the full study, and test episodes per seed.
 SEEDS = tuple(range(10))
@@ -163,7 +165,7 @@ class DatasetPlan:
     env_id: str
     bag: str | None = None
     spec: Any = None
-    collect: tuple[str, ...] = ()  # else: ``cq2l collect`` flags of a bag made under ``root``
+    collect: tuple[tuple[str, Any], ...] = ()  # else: ``CollectRequest`` fields of a bag made under ``root``
     learners: tuple[str, ...] | None = None  # the learners trained on it (None: the plan's every one)
 
     def path(self, root: Path) -> Path:
@@ -173,7 +175,11 @@ class DatasetPlan:
         if self.spec is None:
             bag = root / self.name.replace("/", "-")
             if not bag.exists():
-                _cq2l_json(["collect", "--env", self.env_id, *self.collect, "--out", str(bag)])
+                from cq2l_ros.app.collect import CollectRequest, collect
+                from cq2l_ros.app.inprocess import run_quietly
+
+                run_quietly("collect", collect, CollectRequest(env=self.env_id, out=str(bag), quiet=True,
+                                                               **dict(self.collect)))
             return bag
         from cq2l_ros.datasets import ensure_dataset
 
@@ -312,12 +318,13 @@ def _dataset_plans(env_id: str) -> tuple[DatasetPlan, ...]:
         from cq2l_ros.datasets import dataset_specs
     except ImportError:
         short = env_id.split("-")[0].lower()
-        steps = ("--steps", "100000")
-        plans = [DatasetPlan(f"{short}/random", env_id, collect=("--policy", "random", *steps))]
+        steps = ("steps", 100_000)
+        plans = [DatasetPlan(f"{short}/random", env_id, collect=(("policy", "random"), steps))]
         for seed in (1, 2, 3):
-            policy = ("--policy", "energy") if env_id == "MountainCar-v0" else ("--policy", "dqn", "--epsilon", "0.3")
-            name = f"{short}/{policy[1]}-s{seed}"
-            plans.append(DatasetPlan(name, env_id, collect=(*policy, "--seed", str(seed), *steps)))
+            policy: tuple[tuple[str, Any], ...] = ((("policy", "energy"),) if env_id == "MountainCar-v0"
+                                                   else (("policy", "dqn"), ("epsilon", 0.3)))
+            name = f"{short}/{policy[0][1]}-s{seed}"
+            plans.append(DatasetPlan(name, env_id, collect=(*policy, ("seed", seed), steps)))
         return tuple(plans)
     return tuple(DatasetPlan(spec.name, env_id, spec=spec) for spec in dataset_specs(env_id))
 
@@ -355,7 +362,7 @@ def quick_plan(bag: str | None = None) -> StudyPlan:
             from cq2l_ros.datasets import dataset_specs
         except ImportError:  # a random-policy bag of our own
             dataset = DatasetPlan("cartpole/random-quick", env_id,
-                                  collect=("--policy", "random", "--steps", str(QUICK["data_steps"])))
+                                  collect=(("policy", "random"), ("steps", int(QUICK["data_steps"]))))
         else:
             specs = dataset_specs(env_id)
             spec = next((s for s in specs if s.collector == "random"), specs[0])
@@ -444,18 +451,6 @@ def _split_data(bag: str, env_id: str):
     return protocol.holdout_split(data)
 
 
-def _cq2l_json(argv: list[str]) -> dict[str, Any]:
-    """Run one ``cq2l`` subcommand in this process; its JSON answer."""
-    from cq2l_ros.cli import main
-
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        code = main([*argv, "--json", "--quiet"])
-    if code != 0:
-        raise RuntimeError(f"cq2l {' '.join(argv[:3])} ... failed (exit code {code})")
-    return json.loads(out.getvalue())
-
-
 def _read_curve(path: Path) -> dict[int, float]:
     """Validation return by update of a ``curve.csv``."""
     from cq2l_ros.plotting import read_curve
@@ -488,11 +483,22 @@ def train_flags(run: RunSpec) -> tuple[list[str], dict[str, str]]:
     return common, {"--learner": run.learner, "--seed": str(run.seed), **dict(run.config)}
 
 
-def _train_cq2l(run: RunSpec, out: Path) -> float:
-    """Train one run with ``cq2l train``; its update time (evaluations excluded)."""
+def train_request(run: RunSpec, out: Path) -> TrainRequest:
+    """The training run of ``run`` (``train_flags``: its part's, then its own), into ``out``."""
+    from cq2l_ros.app.train import option_pairs, request_from_options
+
     common, own = train_flags(run)
-    summary = _cq2l_json(["train", run.bag, *common, *(part for pair in own.items() for part in pair),
-                          "--out", str(out)])
+    # A run without run.json was interrupted: its folder is the study's to start again.
+    return request_from_options([run.bag], [*option_pairs(common), *own.items()], str(out), overwrite=True,
+                                quiet=True)
+
+
+def _train_cq2l(run: RunSpec, out: Path) -> float:
+    """Train one run (``app.train``, as ``cq2l train``); its update time (evaluations excluded)."""
+    from cq2l_ros.app.inprocess import run_quietly
+    from cq2l_ros.app.train import train
+
+    summary = run_quietly("train", train, train_request(run, out)).summary
     return float(summary.get("train_seconds", float("nan")))
 
 
@@ -694,11 +700,14 @@ def tune(runs: Sequence[RunSpec], workdir: Path, jobs: int = 1, log: Callable[[s
             for record in _tune_task((unit, str(workdir))):
                 finished(record)
     elif units:
-        with ProcessPoolExecutor(jobs) as pool:
+        pool = ProcessPoolExecutor(jobs)
+        try:
             futures = [pool.submit(_tune_task, (unit, str(workdir))) for unit in units]
             for future in as_completed(futures):
                 for record in future.result():
                     finished(record)
+        finally:  # on Ctrl-C the runs not started are dropped, not run to the end before the study stops
+            pool.shutdown(wait=True, cancel_futures=True)
     return records
 
 
@@ -789,7 +798,7 @@ def test_returns(records: Sequence[dict], env_id: str, episodes: int, done_file:
                 write_atomic(digest_file, json.dumps(digests, indent=1) + "\n")
     finally:
         if jobs > 1:
-            pool.shutdown()
+            pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C the candidates not started are dropped
     return cache
 
 
@@ -1381,7 +1390,7 @@ def estimate(plan: StudyPlan, workdir: Path, jobs: int, probe_steps: tuple[int, 
     per_env: dict[str, dict[str, dict[str, float]]] = {}
     for env in plan.envs:
         spec = env_spec(env.env_id)
-        probe = DatasetPlan(f"probe-{env.env_id}", env.env_id, collect=("--policy", "random", "--steps", "5000"))
+        probe = DatasetPlan(f"probe-{env.env_id}", env.env_id, collect=(("policy", "random"), ("steps", 5000)))
         bag = str(probe.path(workdir / "datasets"))
         train, held_out = _split_data(bag, env.env_id)
         reps = max(1, round(0.1 * 100_000 / len(held_out)))
@@ -1472,6 +1481,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-vectorise", action="store_true", help="train every run alone (default: circuits of one "
                    "shape train as vectorised groups, as cq2l sweep --vectorise)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the results from the finished parts")
+    p.add_argument("--replace-results", action="store_true", help="write OUT even when it reports parts that the "
+                   "new results would not (default: refused, so results are never replaced by fewer parts)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_reproduce)
     return p
@@ -1545,6 +1556,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(rows, indent=2))
         return 0
+    finished = finished_parts(workdir)
+    # What the results will report (the quick run: its own parts; else every finished part).
+    planned = [p.name for p in parts] if args.quick else sorted({*finished, *([] if args.report_only else
+                                                                                [p.name for p in parts])})
+    unfinished = [name for name in planned if name not in finished]
+    if args.report_only and (not planned or unfinished):
+        return _bad(f"nothing to report: {'part ' + unfinished[0] + ' is not' if unfinished else 'no part is'} "
+                    f"finished under {workdir / 'parts'} (run the parts first, or pass the --workdir that holds them)")
+    lost = parts_lost(out, planned)  # checked before any part runs: hours of training never end in a refusal
+    if lost and not args.replace_results:
+        return _bad(f"{out} reports {len(lost)} part(s) that the new results would not ({', '.join(lost[:3])}): "
+                    f"pass --replace-results to replace them, or choose another --out")
     started = time.perf_counter()
     if not args.report_only:
         for i, part in enumerate(parts, 1):
@@ -1559,6 +1582,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             f"{result['wall_seconds']:.0f}s")
     print(json.dumps(result, indent=2) if args.json else text)
     return 0
+
+
+def parts_lost(out: Path, parts: Sequence[str]) -> list[str]:
+    """The parts that the results in ``out`` (its ``parts.json``) report and ``parts`` do not:
+    what writing the results of ``parts`` there would drop. ``[]`` for a new folder.
+    """
+    try:
+        manifests = json.loads((out / "parts.json").read_text())
+        reported = [m["part"] for m in manifests]
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, TypeError, KeyError):  # unreadable: whatever it held would be replaced
+        return [str(out / "parts.json")]
+    return [name for name in reported if name not in set(parts)]
 
 
 def _bad(message: str) -> int:

@@ -141,6 +141,33 @@ def test_part_resumes_tests_after_choosing_and_writes_results(tuned, tmp_path: P
     assert again["wall_seconds"] >= manifest["wall_seconds"]  # the time spent before is kept, not replaced
 
 
+def test_report_only_refuses_to_replace_results_by_fewer_parts(tuned, tmp_path: Path, capsys) -> None:
+    plan, work, _, _, _ = tuned
+    part, out = plan.parts()[0], tmp_path / "results"
+    study.run_part(plan, part, work, jobs=1, log=lambda _m: None)  # finished (resumed if done before)
+    out.mkdir()
+    reported = [{"part": part.name}, {"part": "acrobot/dqn-s1/quantum"}]
+    (out / "parts.json").write_text(json.dumps(reported))
+    (out / "summary.csv").write_text("kept\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # A workdir with nothing finished: nothing to report, and the results stay.
+    empty = tmp_path / "empty"
+    assert study.main(["--report-only", "--workdir", str(empty), "--out", str(out), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cq2l reproduce: error: nothing to report") and "\n" not in err
+    # Fewer parts than the results report: refused, naming the part that would be lost.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "acrobot/dqn-s1/quantum" in err and "--replace-results" in err and "\n" not in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # Asked for explicitly, the results are replaced by the finished part's.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures",
+                       "--replace-results"]) == 0
+    assert [m["part"] for m in json.loads((out / "parts.json").read_text())] == [part.name]
+    # The same parts again need no flag.
+    assert study.main(["--report-only", "--workdir", str(work), "--out", str(out), "--no-figures"]) == 0
+
+
 def test_a_candidate_trained_again_is_tested_again(tuned, tmp_path: Path, monkeypatch) -> None:
     # Test returns are cached by checkpoint path; a run trained again (its folder removed, or a
     # fix) writes new checkpoints at the same paths, which must not inherit the old returns.
@@ -219,9 +246,8 @@ def test_environment_settings_make_each_learners_default_and_never_undo_a_preset
 def test_a_vectorised_group_trains_each_member_with_its_own_environment_flags(env_id: str, part_name: str) -> None:
     # A group trains with one set of common flags (its first run's): CQ2L/C and VQ-DQN in a group
     # led by CQ2L/D took the environment's alpha 4.0 and trained as CQ2L/D.
-    from cq2l_ros.cli import learner_overrides
     from cq2l_ros.learners import make_config
-    from cq2l_ros.sweep import Member, member_arguments
+    from cq2l_ros.sweep import Member, member_request
 
     plan = study.default_plan([env_id])
     part = study.select_parts(plan, [part_name])[0]
@@ -231,11 +257,11 @@ def test_a_vectorised_group_trains_each_member_with_its_own_environment_flags(en
     for group in groups:
         common = study.train_flags(group[0])[0]  # what tune_group trains the whole group with
         for run in group:
-            args = member_arguments(Member(run.folder, study.train_flags(run)[1]), ["bag"], common, Path("."))
-            in_group = make_config(run.learner, **learner_overrides(args))
-            alone_args = member_arguments(Member(run.folder, study.train_flags(run)[1]), ["bag"],
-                                          study.train_flags(run)[0], Path("."))
-            assert in_group == make_config(run.learner, **learner_overrides(alone_args)), (run.learner, run.config)
+            request = member_request(Member(run.folder, study.train_flags(run)[1]), ["bag"], common, Path("."))
+            in_group = make_config(run.learner, **request.overrides())
+            alone = member_request(Member(run.folder, study.train_flags(run)[1]), ["bag"],
+                                   study.train_flags(run)[0], Path("."))
+            assert in_group == make_config(run.learner, **alone.overrides()), (run.learner, run.config)
             if run.learner in ("cq2l_c", "vqdqn"):
                 assert in_group.alpha == 0.0
 

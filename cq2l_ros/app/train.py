@@ -8,9 +8,11 @@ Bad input is a ``Cq2lError`` with the command's one-line reason.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,6 +31,8 @@ if TYPE_CHECKING:
 CANDIDATES_DIR = "candidates"
 SELECTED_NAME = "selected.json"
 SELECTION_NAME = "selection.json"
+#: The files of a run in its folder besides the candidates (``result.json``: a sweep member's summary).
+RUN_FILES = ("checkpoint.json", "curve.csv", SELECTED_NAME, SELECTION_NAME, "result.json")
 
 
 @dataclass(frozen=True)
@@ -68,7 +72,8 @@ class TrainRequest:
     ``settings`` holds the ``LearnerConfig`` settings given by name (the others keep the
     learner's defaults, or on ``resume`` the checkpoint's). ``select`` ``"none"`` trains on
     every episode; ``"fqe"``/``"td"`` hold out ``holdout`` of them and choose among the
-    last ``candidates`` checkpoints. Everything is written under ``out``.
+    last ``candidates`` checkpoints. Everything is written under ``out``; a new run into a
+    folder that holds anything needs ``overwrite`` (which removes the run's files only).
     """
 
     dataset: DatasetRequest
@@ -83,6 +88,7 @@ class TrainRequest:
     holdout: float = HOLDOUT_FRACTION
     candidates: int = 5
     resume: bool = False
+    overwrite: bool = False
     quiet: bool = False
 
     def overrides(self) -> dict[str, Any]:
@@ -317,13 +323,63 @@ def _environment_line(task: Any, applied: dict[str, Any]) -> str:
 # ---- the run ------------------------------------------------------------------------
 
 
+def run_files(out: Path) -> list[Path]:
+    """The files of a training run (or a sweep member) in ``out``: what ``overwrite`` removes,
+    and nothing else of the folder.
+    """
+    found = [out / name for name in RUN_FILES if (out / name).is_file()]
+    return found + [p for p in sorted((out / CANDIDATES_DIR).glob("checkpoint_*.json")) if _is_candidate(p)]
+
+
+def _is_candidate(path: Path) -> bool:
+    """Whether ``path`` has the name a run gives a candidate: ``checkpoint_<updates>.json``."""
+    return path.is_file() and path.name.startswith("checkpoint_") and path.name[len("checkpoint_"):-5].isdigit()
+
+
+def _check_run_folder(request: TrainRequest, out: Path) -> bool:
+    """Before a run reads any data: whether it resumes (``resume`` and a checkpoint).
+    ``Cq2lError`` for a file as ``out``, or a new run into a folder holding anything without
+    ``overwrite``. Temporaries of a killed earlier run are removed first.
+    """
+    from cq2l_ros.fileio import remove_stale_temporaries_in
+
+    if out.exists() and not out.is_dir():
+        raise Cq2lError(f"--out {out} is a file, not a folder")
+    for folder in (out, out / CANDIDATES_DIR):
+        removed = remove_stale_temporaries_in(folder)
+        if removed:
+            print(f"cq2l train: removed {removed} unfinished temporary file(s) of an interrupted write in {folder}",
+                  file=sys.stderr)
+    ckpt_path = out / "checkpoint.json"
+    resuming = request.resume and ckpt_path.exists()
+    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if not resuming and held and not request.overwrite:
+        listed = ", ".join(held[:3]) + (", ..." if len(held) > 3 else "")
+        how = "--resume to continue its run, " if ckpt_path.exists() else ""
+        raise Cq2lError(f"--out {out} is not empty ({listed}): pass {how}--overwrite to replace the run (only the "
+                        f"files cq2l train writes are removed), or choose another --out")
+    return resuming
+
+
+def _diverged(err: Exception, ckpt_path: Path) -> Cq2lError:
+    """The one-line report of a diverged run, saying what was kept."""
+    from cq2l_ros.checkpoint import Checkpoint, CheckpointError
+
+    try:
+        kept = f"the last finite checkpoint, {ckpt_path} at {Checkpoint.load(ckpt_path).metadata.get('updates')} " \
+               "updates, is kept"
+    except CheckpointError:
+        kept = "no checkpoint was written"
+    return Cq2lError(f"{err}; {kept}")
+
+
 def train(request: TrainRequest) -> TrainResult:
     """One offline training run (``cq2l train``): load the data, hold out episodes for the
     selection, build (or on ``resume`` continue) the learner, train, write the curve, the
     checkpoints and the selection files under ``request.out``.
     """
     from cq2l_ros.checkpoint import Checkpoint, CheckpointError
-    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, Learner
+    from cq2l_ros.learners import DEFAULT_TRAIN_STEPS, PRESETS, DivergenceError, Learner
     from cq2l_ros.training import train_offline
 
     learner_name = request.learner or "cq2l"
@@ -333,19 +389,18 @@ def train(request: TrainRequest) -> TrainResult:
         raise Cq2lError("--steps must be >= 1")
     if request.candidates < 1:
         raise Cq2lError("--candidates must be >= 1")
+    out = Path(request.out)
+    resuming = _check_run_folder(request, out)
     dataset = load_dataset(request.dataset)
     data, described, env_id = dataset.transitions, dataset.described, dataset.task.name
     held_out = None
     if request.select != "none":
         data, held_out, described = hold_out(data, request.holdout, described)
-    out = Path(request.out)
-    if out.exists() and not out.is_dir():
-        raise Cq2lError(f"--out {out} is a file, not a folder")
     ckpt_path = out / "checkpoint.json"
     changes: list[str] = []
     applied: dict[str, Any] = {}
     steps = request.steps
-    if request.resume and ckpt_path.exists():
+    if resuming:
         # The settings given are applied (and reported), the others keep the checkpoint's values;
         # the schedule is re-planned to end at steps (README: resuming).
         try:
@@ -396,13 +451,24 @@ def train(request: TrainRequest) -> TrainResult:
     meta = {"dataset": [str(b) for b in request.dataset.bags], "dataset_description": described,
             "dataset_env_id": dataset.data_env_id, "learner": learner_name,
             "holdout_fraction": request.holdout if held_out is not None else None}
-    earlier = _saved_candidates(out, learner.updates) if request.resume else []
-    result = train_offline(
-        learner, data, steps, request.eval_every, request.eval_episodes,
-        ckpt_path, request.checkpoint_every, meta, progress, request.checkpoint_every, request.candidates,
-    )
-    return finish_train_run(request, learner_name, env_id, described, learner, result, held_out, changes, earlier,
-                            applied)
+    earlier = _saved_candidates(out, learner.updates) if resuming else []
+    try:
+        if not resuming:
+            for path in run_files(out):  # overwrite (a new run in a folder that held anything needs it)
+                path.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK):  # before the first update, not at the first checkpoint
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+        result = train_offline(
+            learner, data, steps, request.eval_every, request.eval_episodes,
+            ckpt_path, request.checkpoint_every, meta, progress, request.checkpoint_every, request.candidates,
+        )
+        return finish_train_run(request, learner_name, env_id, described, learner, result, held_out, changes,
+                                earlier, applied)
+    except DivergenceError as err:
+        raise _diverged(err, ckpt_path) from None
+    except OSError as err:  # read-only or full out: every file is written atomically, so none is half-written
+        raise Cq2lError(f"--out {out}: cannot write: {err.strerror or err}") from None
 
 
 def finish_train_run(request: TrainRequest, learner_name: str, env_id: str, described: str, learner: Learner,
@@ -483,7 +549,8 @@ def _select(request: TrainRequest, out: Path, candidates: list, held_out, learne
     folder = out / CANDIDATES_DIR
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.glob("checkpoint_*.json"):  # only the kept candidates stay
-        old.unlink()
+        if _is_candidate(old):
+            old.unlink()
     rows = []
     for checkpoint, value in zip(candidates, chosen.scores):
         updates = int(checkpoint.metadata["updates"])
@@ -502,3 +569,63 @@ def _select(request: TrainRequest, out: Path, candidates: list, held_out, learne
               "selected_validation_return": validation.mean if validation is not None else None, "path": str(path)}
     write_atomic(out / SELECTION_NAME, json.dumps(report, indent=2) + "\n")
     return report
+
+
+# ---- a run named by its options (the records of sweeps and the study) ----------------
+
+#: The request fields a sweep member's or a study run's options name, besides the learner's settings.
+_DATASET_OPTIONS: dict[str, tuple[str, type]] = {
+    "--env": ("env", str), "--task": ("task", str), "--obs-dim": ("obs_dim", int), "--n-actions": ("n_actions", int),
+    "--mapping": ("mapping", str), "--episodes": ("episodes", int), "--episode-range": ("episode_range", str),
+    "--window": ("window", str)}
+_RUN_OPTIONS: dict[str, tuple[str, type]] = {
+    "--learner": ("learner", str), "--steps": ("steps", int), "--eval-every": ("eval_every", int),
+    "--eval-episodes": ("eval_episodes", int), "--checkpoint-every": ("checkpoint_every", int),
+    "--select": ("select", str), "--holdout": ("holdout", float), "--candidates": ("candidates", int)}
+
+
+def _typed(option: str, kind: type, text: str) -> Any:
+    """``text`` as ``kind``; a float must be finite (``nan`` passes every range check)."""
+    import math
+
+    try:
+        value = kind(text)
+    except (TypeError, ValueError):
+        raise Cq2lError(f"{option}: not a {kind.__name__}: {text!r}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise Cq2lError(f"{option}: must be a finite number, got {text!r}")
+    return value
+
+
+def request_from_options(bags: Sequence[str], options: Sequence[tuple[str, str]], out: str,
+                         **fields: Any) -> TrainRequest:
+    """The run that ``(option, value)`` pairs name, in ``cq2l train``'s option names (how a
+    sweep records its members and the study its runs, e.g. ``("--alpha", "0.25")``; a later
+    pair wins), on ``bags``, writing into ``out``; ``fields`` set the other request fields
+    (``quiet``, ``overwrite``). ``Cq2lError`` for an option no run has or a value of the
+    wrong type.
+    """
+    from cq2l_ros.learners import settings
+
+    by_option = {s.option: s for s in settings()}
+    dataset: dict[str, Any] = {}
+    run: dict[str, Any] = {}
+    given: dict[str, Any] = {}
+    for option, text in options:
+        if option in _DATASET_OPTIONS:
+            name, kind = _DATASET_OPTIONS[option]
+            dataset[name] = _typed(option, kind, text)
+        elif option in _RUN_OPTIONS:
+            name, kind = _RUN_OPTIONS[option]
+            run[name] = _typed(option, kind, text)
+        elif option in by_option:
+            given[by_option[option].name] = _typed(option, by_option[option].kind, text)
+        else:
+            raise Cq2lError(f"{option}: no setting of a training run")
+    return TrainRequest(DatasetRequest(tuple(str(b) for b in bags), **dataset), out=out, settings=given,
+                        **run, **fields)
+
+
+def option_pairs(flags: Sequence[str]) -> list[tuple[str, str]]:
+    """``["--a", "1", "--b", "2"]`` as ``[("--a", "1"), ("--b", "2")]``."""
+    return list(zip(flags[::2], flags[1::2]))

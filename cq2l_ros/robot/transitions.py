@@ -4,7 +4,9 @@ Steps, for a bag (or any time-ordered stream of ``(topic, receive_ns, msg)``; ``
 the recorder's receive time):
 
 1. **Observations.** Each message of an observation input is turned into its values at once;
-   one that lacks a mapped joint or element is counted (``skipped``) and ignored. With several
+   one that lacks a mapped joint or element, or whose values are not all finite (a sensor's NaN or
+   infinity), is counted (``skipped``, the latter as ``<topic>: non-finite value``) and ignored, so
+   the transitions written are always ones the package's readers accept. With several
    inputs the values are synchronised (:mod:`cq2l_ros.robot.sync`, on header stamps when every
    input type has a header, else on receive times; a zero header stamp counts as none).
    Observations are ordered by header stamp when every one has one, else by receive time (of
@@ -162,7 +164,13 @@ class RobotSummary:
                 f"{self.commands_matched} labelled, {self.dropped} pairs dropped ({self.no_command} without "
                 f"command, {self.beyond_tolerance} beyond tolerance, {self.reset} reset jumps"
                 + (f", {self.no_reward} without reward" if self.no_reward else "")
-                + f"), {self.skipped_total} messages skipped")
+                + f"), {self.skipped_total} messages skipped"
+                + (f" ({self.non_finite_messages} with NaN or infinite values)" if self.non_finite_messages else ""))
+
+    @property
+    def non_finite_messages(self) -> int:
+        """Observation messages skipped because a mapped value was NaN or infinite."""
+        return sum(n for key, n in self.skipped.items() if key.endswith(NON_FINITE))
 
     def ambiguity_line(self) -> str:
         """A one-line account of how certain the action labels are."""
@@ -174,6 +182,10 @@ class RobotSummary:
                 f"({self.period_source}); windows without command {self.windows_without_command}, with several "
                 f"{self.windows_with_several}, commands near a tick {self.commands_near_tick}, gaps {self.gaps}, "
                 f"resets {self.resets}")
+
+
+#: The ``skipped`` key of an observation message with a NaN or infinite mapped value: ``<topic>: non-finite value``.
+NON_FINITE = ": non-finite value"
 
 
 def mapped_topics(mapping: RobotMapping) -> dict[str, str]:
@@ -236,6 +248,9 @@ def build_transitions(
                 values = source.values(msg)
             except SkipMessage as skip:
                 skipped[f"{topic}: {skip.key[1] if skip.key else skip.reason}"] += 1
+                continue
+            if not np.all(np.isfinite(values)):  # a bag's reader refuses such rows: never write them
+                skipped[f"{topic}{NON_FINITE}"] += 1
                 continue
             for path in source.fields:
                 found[(topic, path.text)] += 1
