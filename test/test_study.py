@@ -16,6 +16,7 @@ import pytest
 from cq2l_ros import protocol, selection, study
 from cq2l_ros.data.bags import write_bag
 from cq2l_ros.data.dataset import Transitions
+from cq2l_ros.study import test as study_test  # the phase module whose worker the test watches
 
 
 def _bag(path: Path, episodes: int = 20, length: int = 10) -> str:
@@ -179,7 +180,7 @@ def test_a_candidate_trained_again_is_tested_again(tuned, tmp_path: Path, monkey
     saved = Path(changed).read_bytes()
     tested: list[str] = []
     real = study._test_task
-    monkeypatch.setattr(study, "_test_task", lambda task: (tested.append(task[0]), real(task))[1])
+    monkeypatch.setattr(study_test, "_test_task", lambda task: (tested.append(task[0]), real(task))[1])
     try:
         Path(changed).write_bytes(Path(other).read_bytes())  # what training it again would do
         again = study.test_returns(records, "CartPole-v0", 2, done, jobs=1, log=lambda _m: None)
