@@ -252,6 +252,25 @@ def test_node_tables_list_every_parameter_with_its_default_and_liveness():
             assert (" live |" in row) == param.live, row
 
 
+def test_readme_lists_every_parameter_with_its_type_default_and_liveness():
+    """The README's compact lists name each node's parameters (or the shared list does), exactly once."""
+    from cq2l_ros.nodes import docs
+    from cq2l_ros.nodes.common import _type_name
+
+    text = docs.compact_node_tables()
+    shared_part = text.split("#### ")[0]
+    for name, (cls, _) in docs.NODES.items():
+        section = text.split(f"#### {name}: ")[1].split("#### ")[0]
+        for param in cls.PARAMETERS:
+            live = ", live" if param.live else ""
+            entry = f"`{param.name}` ({_type_name(param.type)}, {docs.default_text(param)}{live})"
+            where = shared_part if param.name in docs.SHARED_PARAMETERS else section
+            assert where.count(entry) == 1, (name, entry)
+            if param.name in docs.SHARED_PARAMETERS:
+                assert name in shared_part.split(entry)[1].split("·")[0], (name, param.name)
+                assert f"`{param.name}` (" not in section, (name, param.name)
+
+
 #: The services rclpy gives every node (parameters, type description, logger levels).
 RCLPY_SERVICES = {"describe_parameters", "get_parameter_types", "get_parameters", "list_parameters",
                   "set_parameters", "set_parameters_atomically", "get_type_description",

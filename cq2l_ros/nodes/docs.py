@@ -127,20 +127,26 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
+def _topic_table(topics: tuple[Topic, ...]) -> list[str]:
+    lines = ["| topic | in/out | type | QoS | when |", "|---|---|---|---|---|"]
+    for topic in topics:
+        arrow = "in" if topic.direction == "sub" else "out"
+        name_cell = topic.name if topic.name.startswith(("the ", "each ")) else f"`{topic.name}`"
+        type_cell = topic.type if topic.type.startswith(("the ", "from ", "`")) else f"`{topic.type}`"
+        lines.append(f"| {name_cell} | {arrow} | {type_cell} | {topic.qos} | {topic.when} |")
+    return lines
+
+
+def _summary(cls: type) -> str:
+    doc = sys.modules[cls.__module__].__doc__ or ""
+    return doc.split("\n\n")[0].partition(": ")[2].replace("\n", " ").strip()
+
+
 def node_tables(with_descriptions: bool) -> str:
-    """Every node's topic table and parameter table, as Markdown."""
+    """Every node's topic table and parameter table (with range and description), as Markdown."""
     lines = [SERVICES, ""]
     for name, (cls, topics) in NODES.items():
-        doc = sys.modules[cls.__module__].__doc__ or ""
-        summary = doc.split("\n\n")[0].partition(": ")[2].replace("\n", " ").strip()
-        lines += [f"#### {name}: {summary}", ""]
-        lines += ["| topic | in/out | type | QoS | when |", "|---|---|---|---|---|"]
-        for topic in topics:
-            arrow = "in" if topic.direction == "sub" else "out"
-            name_cell = topic.name if topic.name.startswith(("the ", "each ")) else f"`{topic.name}`"
-            type_cell = topic.type if topic.type.startswith(("the ", "from ", "`")) else f"`{topic.type}`"
-            lines.append(f"| {name_cell} | {arrow} | {type_cell} | {topic.qos} | {topic.when} |")
-        lines.append("")
+        lines += [f"#### {name}: {_summary(cls)}", "", *_topic_table(topics), ""]
         head = "| parameter | type | default | range | live |"
         rule = "|---|---|---|---|---|"
         if with_descriptions:
@@ -153,6 +159,60 @@ def node_tables(with_descriptions: bool) -> str:
                 row += f" {_cell(param.description)} |"
             lines.append(row)
         lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+#: Parameters that mean the same in every node that has them, listed once in the README.
+SHARED_PARAMETERS = ("warn_throttle", "diagnostics_period")
+#: Width the README's parameter lists are wrapped to (never inside an entry).
+LIST_WIDTH = 100
+
+
+def _param_entry(param: Param) -> str:
+    """``name`` (type, default[, live]): one entry of the README's parameter lists."""
+    live = ", live" if param.live else ""
+    return f"`{param.name}` ({_type_name(param.type)}, {default_text(param)}{live})"
+
+
+def _wrapped(head: str, entries: list[str]) -> list[str]:
+    """``head`` and the entries joined by ' · ', wrapped between entries."""
+    lines, line = [], head
+    for i, entry in enumerate(entries):
+        piece = entry + (" ·" if i < len(entries) - 1 else "")
+        if len(line) + 1 + len(piece) > LIST_WIDTH and line:
+            lines.append(line)
+            line = piece
+        else:
+            line = f"{line} {piece}" if line else piece
+    lines.append(line)
+    return lines
+
+
+def _shared(name: str) -> tuple[Param, list[str]] | None:
+    """The shared parameter ``name`` and the nodes that have it, if it is the same in each."""
+    found = [(node, p) for node, (cls, _) in NODES.items() for p in cls.PARAMETERS if p.name == name]
+    if len(found) < 2:
+        return None
+    first = found[0][1]
+    if any((p.type, p.default, p.live) != (first.type, first.default, first.live) for _, p in found):
+        return None
+    return first, [node for node, _ in found]
+
+
+def compact_node_tables() -> str:
+    """README.md's variant: each node's topics, and its parameters as one wrapped list
+    (type, default, live; ranges and descriptions are in docs/nodes.md and ``--help``), the
+    parameters shared by several nodes listed once.
+    """
+    shared = {name: found for name in SHARED_PARAMETERS if (found := _shared(name))}
+    lines = [SERVICES, ""]
+    if shared:
+        entries = [f"{_param_entry(param)} in {', '.join(nodes)}" for param, nodes in shared.values()]
+        lines += [*_wrapped("Shared parameters:", entries), ""]
+    for name, (cls, topics) in NODES.items():
+        lines += [f"#### {name}: {_summary(cls)}", "", *_topic_table(topics), ""]
+        own = [_param_entry(p) for p in cls.PARAMETERS if p.name not in shared]
+        lines += [*_wrapped("Parameters:", own), ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -173,12 +233,12 @@ def nodes_page() -> str:
 
 
 def readme_with_tables(readme: str) -> str:
-    """README.md's text with the part between ``BEGIN`` and ``END`` regenerated (compact tables)."""
+    """README.md's text with the part between ``BEGIN`` and ``END`` regenerated (compact lists)."""
     head, found, rest = readme.partition(BEGIN)
     _, found_end, tail = rest.partition(END)
     if not found or not found_end:
         raise ValueError(f"README.md has no node-table markers ({BEGIN!r} ... {END!r})")
-    return f"{head}{BEGIN}\n{node_tables(with_descriptions=False)}{END}{tail}"
+    return f"{head}{BEGIN}\n{compact_node_tables()}{END}{tail}"
 
 
 def main(argv: list[str] | None = None) -> int:
