@@ -44,6 +44,7 @@ OPTIONAL = {
     "numba": ("requirements.txt", "numba"), "threadpoolctl": ("requirements.txt", "threadpoolctl"),
     "qiskit": ("requirements.txt", "qiskit"), "qiskit_aer": ("requirements.txt", "qiskit-aer"),
     "qiskit_qasm3_import": ("requirements.txt", "qiskit-qasm3-import"),
+    "qiskit_ibm_runtime": ("requirements.txt", "qiskit-ibm-runtime"),
     "minari": ("requirements.txt", "minari"), "h5py": ("requirements.txt", "minari[hdf5"),
     "rliable": ("requirements-study.txt", "rliable"), "scipy": ("requirements-study.txt", "rliable"),
     "matplotlib": ("requirements-study.txt", "matplotlib"),
