@@ -6,9 +6,13 @@ Two interfaces (parameter ``interface``):
   environment, and publishes every transition on ``cq2l/transitions``.
 - ``robot``: the task as a simulated robot with a driver's interface. A timer at ``rate_hz``
   (default: the task's own time step, 50 Hz for CartPole) applies the newest command received
-  on ``cmd`` (``std_msgs/msg/Float64``, or ``geometry_msgs/msg/Twist`` / ``TwistStamped``
-  ``linear.x`` by ``command_type``), steps the task and publishes the state as
-  ``sensor_msgs/msg/JointState`` on ``joint_states``, stamped by the node clock. The robot does
+  on ``cmd`` (``std_msgs/msg/Float64`` ``data``, ``geometry_msgs/msg/Twist`` / ``TwistStamped``
+  ``linear.x``, or ``std_msgs/msg/Float64MultiArray`` ``data[0]``, by ``command_type``), steps
+  the task and publishes the state as ``sensor_msgs/msg/JointState`` on ``joint_states``,
+  stamped by the node clock, then the step's reward (``std_msgs/msg/Float32``) on ``reward`` and
+  whether it ended the episode (``std_msgs/msg/Bool``, true on its last step, terminal or the
+  time limit) on ``episode_end``: a driver that reports both, published with every step and never
+  with a state no step produced (a start state, the start state while waiting). The robot does
   not wait for anyone: a tick with no command newer than the last tick holds the last one and
   counts as a stale-command tick; after ``command_timeout`` seconds with no command at all it
   applies the safe command (no push, 0) instead, as ``ros2_control``-style drivers do, each such
@@ -86,7 +90,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from std_msgs.msg import Float32, Float32MultiArray, Int32, UInt32
+from std_msgs.msg import Bool, Float32, Float32MultiArray, Int32, UInt32
 
 from cq2l_ros import protocol
 from cq2l_ros.checkpoint import write_atomic
@@ -113,13 +117,17 @@ from cq2l_ros.nodes.robot_io import COMMAND_QOS, message_type, now_ns, set_stamp
 
 MODES = ("greedy", "random", "epsilon")
 INTERFACES = ("lockstep", "robot")
-#: Robot mode's command types: each carries the command in ``data`` or ``linear.x``.
-COMMAND_TYPES = ("std_msgs/msg/Float64", "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
+#: Robot mode's command types: each carries the command in ``data``, ``linear.x`` or ``data[0]``.
+COMMAND_TYPES = ("std_msgs/msg/Float64", "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped",
+                 "std_msgs/msg/Float64MultiArray")
 #: Longest wait for an answer (``timeout``, ``grace``) or for a first one (``startup_timeout``).
 MAX_WAIT = 3600.0
 JOINT_STATES_TOPIC = "joint_states"
 COMMAND_TOPIC = "cmd"
 EPISODE_TOPIC = "episode"
+#: Per-step reports of the robot: the step's reward and whether it was the episode's last.
+REWARD_TOPIC = "reward"
+EPISODE_END_TOPIC = "episode_end"
 #: What the robot applies when its commands stop (command_timeout): no push, no torque.
 SAFE_COMMAND = 0.0
 #: The episode number: latched, so a recorder or policy that starts later knows the episode.
@@ -387,6 +395,8 @@ class GymBridgeNode(Node):
         self.rate = self.rate_hz or task_rate_hz(self.env)
         self.joint_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, COMMAND_QOS)
         self.episode_pub = self.create_publisher(UInt32, EPISODE_TOPIC, EPISODE_QOS)
+        self.reward_pub = self.create_publisher(Float32, REWARD_TOPIC, COMMAND_QOS)
+        self.episode_end_pub = self.create_publisher(Bool, EPISODE_END_TOPIC, COMMAND_QOS)
         self.return_pub = self.create_publisher(Float32, "episode_return", IO_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self.command_sub = self.create_subscription(message_type(self.command_type), COMMAND_TOPIC, self.on_command,
@@ -428,8 +438,11 @@ class GymBridgeNode(Node):
         """Keep the newest command (applied at the next tick) and its control-loop latency."""
         if self.state == "finished":
             return
-        twist = getattr(msg, "twist", msg)  # TwistStamped holds a Twist
-        value = float(msg.data) if hasattr(msg, "data") else float(twist.linear.x)
+        value = command_value(msg)
+        if value is None:
+            self.rejected_commands += 1
+            self.log.warning("command empty", "command ignored: an empty data array")
+            return
         if not math.isfinite(value):
             self.rejected_commands += 1
             self.log.warning("command not finite", f"command {value} ignored: not finite")
@@ -512,6 +525,9 @@ class GymBridgeNode(Node):
         self.steps += 1
         self.episode_return += float(reward)
         self._publish_joints(command)
+        # The step's reports go out after its state, as a driver publishes them with it.
+        self.reward_pub.publish(Float32(data=float(reward)))
+        self.episode_end_pub.publish(Bool(data=bool(terminated or truncated)))
         if terminated or truncated:
             self.stale_per_episode.append(self.episode_stale)
             self.episode_stale = 0
@@ -584,6 +600,17 @@ class GymBridgeNode(Node):
         values = {k: v for k, v in s.items() if k not in ("returns", "stale_ticks_per_episode")}
         level = DiagnosticStatus.OK if s.get("missing_answers", 0) == 0 else DiagnosticStatus.WARN
         self.diag_pub.publish(diagnostic_array(self, f"{self.get_name()}: bridge", values, level, self.state))
+
+
+def command_value(msg) -> float | None:
+    """The command a ``COMMAND_TYPES`` message carries: ``data``, ``linear.x`` (of ``twist`` in a
+    ``TwistStamped``) or the first element of a ``Float64MultiArray``; None for an empty array.
+    """
+    if hasattr(msg, "layout"):  # a multi-array: the robot has one actuated joint, data[0]
+        return float(msg.data[0]) if len(msg.data) else None
+    if hasattr(msg, "data"):
+        return float(msg.data)
+    return float(getattr(msg, "twist", msg).linear.x)  # TwistStamped holds a Twist
 
 
 def task_rate_hz(env) -> float:
