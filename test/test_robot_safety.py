@@ -140,7 +140,10 @@ def test_a_mapping_that_does_not_fit_the_robot_at_start_ends_the_node(graph, tmp
     typo = variant(tmp_path, "typo.yaml", ("position.pole", "position.polle"))
     reason, commands = start_mapping_error(typo, checkpoint, robot)
     assert "no joint 'polle'" in reason and commands == 0
-    imu = variant(tmp_path, "imu.yaml", ("sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu"),
+    # The observation input only: an Imu has no effort to report the applied push in.
+    imu = variant(tmp_path, "imu.yaml", ("      type: sensor_msgs/msg/JointState\n", "      type: sensor_msgs/msg/Imu\n"),
+                  ("  applied: {topic: joint_states, type: sensor_msgs/msg/JointState, field: effort.cart, "
+                   "scale: 10.0}\n", ""),
                   ("[position.cart, velocity.cart, position.pole, velocity.pole]",
                    "[angular_velocity.x, angular_velocity.y, angular_velocity.z, linear_acceleration.x]"))
     reason, commands = start_mapping_error(imu, checkpoint, robot)
