@@ -29,7 +29,8 @@ Reported: each path's data (transitions, episodes, the behaviour's mean return),
 return of each with a 95% interval, the robot checkpoint also played in one process (the
 serving's share of a difference), and the robot path's mean return relative to the gym path's,
 raw (``(robot - gym) / |gym|``) and normalised by random play (``(R + 200) / (gym + 200)``:
-random play never reaches the flag, -200).
+random play never reaches the flag, -200). The exit code is 1 when the raw difference is beyond
+``--tolerance`` (5%).
 """
 
 from __future__ import annotations
@@ -185,29 +186,51 @@ def record(workdir: Path, episodes: int, rate: float, epsilon: float, seed: int)
     return bag, json.loads(summary.read_text())
 
 
-def gym_data(path: Path, episodes: int, epsilon: float, seed: int):
-    """The gym path's data: the behaviour on the same reset states, one decision per step, as a bag."""
+def gym_episodes(path: Path, actions_per_episode: list[list[int]] | int, epsilon: float, seed: int):
+    """Gym-path data from the protocol's validation reset states of ``seed``, as a dataset bag, and
+    its episodes' returns: each episode plays the given actions in order (a list per episode), or
+    the behaviour itself, one decision per step (an episode count).
+    """
     from cq2l_ros.data.bags import write_bag
     from cq2l_ros.data.dataset import Transitions
     from cq2l_ros.evaluation import make_env
 
+    replay = not isinstance(actions_per_episode, int)
+    episodes = len(actions_per_episode) if replay else actions_per_episode
     env = make_env(ENV_ID)
     rows, returns = [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=protocol.episode_seed(protocol.VALIDATION, seed, episode))
-        total, done = 0.0, False
+        total, done, step = 0.0, False, 0
         while not done:
-            position, velocity = (float(v) for v in env.unwrapped.state)
-            action = behaviour_action(position, velocity, epsilon, seed)
+            if replay:
+                planned = actions_per_episode[episode]
+                if step >= len(planned):  # the robot's episode ended here, the task's goes on
+                    rows[-1][-1] = 1.0
+                    break
+                action = planned[step]
+            else:
+                action = behaviour_action(*(float(v) for v in env.unwrapped.state), epsilon, seed)
             next_obs, reward, terminated, truncated, _ = env.step(action)
             rows.append([*obs, action, reward, *next_obs, float(terminated), float(truncated)])
             total += float(reward)
-            obs, done = next_obs, terminated or truncated
+            obs, done, step = next_obs, terminated or truncated, step + 1
         returns.append(total)
     env.close()
     transitions = Transitions.from_rows(np.array(rows), 2)
-    write_bag(path, transitions, metadata={"env_id": ENV_ID, "behaviour": f"energy pumping, epsilon {epsilon}"})
+    source = "the robot log's actions replayed" if replay else f"energy pumping, epsilon {epsilon}"
+    write_bag(path, transitions, metadata={"env_id": ENV_ID, "behaviour": source})
     return transitions, returns
+
+
+def agreement(robot, gym) -> int:
+    """Transitions that are the same step in both datasets (states within float32 rounding)."""
+    if len(robot) != len(gym):
+        return 0  # no step-by-step correspondence
+    same = (np.all(np.abs(robot.obs - gym.obs) <= 1e-6, axis=1) & (robot.actions == gym.actions)
+            & np.all(np.abs(robot.next_obs - gym.next_obs) <= 1e-6, axis=1) & (robot.rewards == gym.rewards)
+            & (robot.terminated == gym.terminated))
+    return int(same.sum())
 
 
 def serve(workdir: Path, checkpoint: Path, episodes: int, rate: float, seed: int) -> dict:
@@ -240,6 +263,9 @@ def main() -> int:
     parser.add_argument("--epsilon", type=float, default=0.2, help="the behaviour's random-action rate")
     parser.add_argument("--seed", type=int, default=0, help="run seed: reset states, behaviour, training")
     parser.add_argument("--steps", type=int, help="training updates of both paths (default: cq2l train's)")
+    parser.add_argument("--tolerance", type=float, default=0.05,
+                        help="exit 1 if the robot path's mean test return is farther than this from the gym path's "
+                        "(relative, raw return)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--workdir", type=Path, help="logs, bags and checkpoints (default: a temporary folder)")
     parser.add_argument("--behaviour", action="store_true", help=argparse.SUPPRESS)
@@ -259,45 +285,54 @@ def main() -> int:
     robot_data = workdir / "robot_transitions"
     counts = json.loads(cq2l("robot-transitions", str(log), "--mapping", str(MAPPING), "--env", ENV_ID,
                              "-o", str(robot_data), "--json", log=workdir / "robot_transitions.log"))
-    gym_bag = workdir / "gym_data"
-    gym_transitions, gym_returns = gym_data(gym_bag, args.episodes, args.epsilon, args.seed)
     robot_transitions = read_bag(robot_data).transitions
+    # The gym path on the same data: the robot log's actions replayed on the task from the same
+    # reset states; and, for how much another log of the same behaviour changes the result, the
+    # behaviour played afresh on the task.
+    actions = [[int(a) for a in robot_transitions.actions[lo:hi]] for lo, hi in robot_transitions.episode_bounds()]
+    gym_bag, fresh_bag = workdir / "gym_data", workdir / "gym_fresh_data"
+    gym_transitions, gym_returns = gym_episodes(gym_bag, actions, args.epsilon, args.seed)
+    fresh_transitions, fresh_returns = gym_episodes(fresh_bag, args.episodes, args.epsilon, args.seed)
     record_wall = time.monotonic() - started
 
-    # Both trainings at once (the machine's two cores), the same flags.
+    # The trainings at once (the machine's two cores), the same flags.
     train = ["--env", ENV_ID, "--seed", str(args.seed), "--eval-every", "0", "--select", "none", "--quiet"]
     if args.steps:
         train += ["--steps", str(args.steps)]
-    runs = {"robot": (robot_data, workdir / "robot_run"), "gym": (gym_bag, workdir / "gym_run")}
+    runs = {"robot": robot_data, "gym": gym_bag, "gym_fresh": fresh_bag}
     procs = {}
-    for name, (data, out) in runs.items():
+    for name, data in runs.items():
         log_file = workdir / f"train_{name}.log"
-        procs[name] = (subprocess.Popen([sys.executable, "-m", "cq2l_ros", "train", str(data), *train, "--out", str(out)],
+        procs[name] = (subprocess.Popen([sys.executable, "-m", "cq2l_ros", "train", str(data), *train,
+                                         "--out", str(workdir / f"{name}_run")],
                                         stdout=log_file.open("w"), stderr=subprocess.STDOUT, cwd=ROOT), log_file)
     for name, (proc, log_file) in procs.items():
         if proc.wait() != 0:
             raise RuntimeError(f"cq2l train ({name}) exited {proc.returncode} (log: {log_file})")
     train_wall = time.monotonic() - started - record_wall
 
-    robot_ckpt, gym_ckpt = workdir / "robot_run" / "checkpoint.json", workdir / "gym_run" / "checkpoint.json"
-    served = serve(workdir, robot_ckpt, args.test_episodes, args.rate, args.seed)
+    checkpoints = {name: workdir / f"{name}_run" / "checkpoint.json" for name in runs}
+    served = serve(workdir, checkpoints["robot"], args.test_episodes, args.rate, args.seed)
 
     def played(path: Path) -> list[float]:  # in one process, as the gym path evaluates
         policy = GreedyPolicy(Checkpoint.load(path))
         return evaluate_policy(lambda o: int(policy.act(np.asarray(o, np.float32).astype(float))), ENV_ID,
                                args.test_episodes, args.seed, protocol.TEST).returns
 
-    gym_test, robot_direct = played(gym_ckpt), played(robot_ckpt)
-    same_episodes = sum(abs(a - b) < 1e-9 for a, b in zip(recorded["returns"], gym_returns))
+    gym_test, fresh_test, robot_direct = (played(checkpoints[n]) for n in ("gym", "gym_fresh", "robot"))
     robot_mean, robot_ci = interval(served["returns"])
     gym_mean, gym_ci = interval(gym_test)
+    fresh_mean, fresh_ci = interval(fresh_test)
     results = {
         "env_id": ENV_ID, "episodes": args.episodes, "test_episodes": args.test_episodes, "rate_hz": args.rate,
         "epsilon": args.epsilon, "seed": args.seed, "workdir": str(workdir),
         "data": {"robot_transitions": len(robot_transitions), "gym_transitions": len(gym_transitions),
+                 "same_steps": agreement(robot_transitions, gym_transitions),
                  "robot_behaviour_mean": float(np.mean(recorded["returns"])),
-                 "gym_behaviour_mean": float(np.mean(gym_returns)), "episodes_with_the_same_return": same_episodes,
-                 "record_stale_command_ticks": recorded["stale_command_ticks"],
+                 "robot_log_mean": float(np.mean(robot_transitions.episode_returns())),
+                 "gym_mean": float(np.mean(gym_returns)),
+                 "fresh_transitions": len(fresh_transitions), "fresh_behaviour_mean": float(np.mean(fresh_returns)),
+                 "record_stale_command_ticks": recorded["stale_command_ticks"], "record_ticks": recorded["ticks"],
                  "terminated": counts["terminated"], "truncated": counts["truncated"],
                  "robot_log_episodes": counts["episodes"], "labels_from": counts["labels_from"]},
         "robot": {"returns": served["returns"], "mean_return": robot_mean, "ci95": robot_ci,
@@ -305,25 +340,33 @@ def main() -> int:
                   "latency_p50_ms": served["latency_p50_ms"], "latency_p99_ms": served["latency_p99_ms"]},
         "robot_checkpoint_in_one_process": {"returns": robot_direct, "mean_return": interval(robot_direct)[0]},
         "gym": {"returns": gym_test, "mean_return": gym_mean, "ci95": gym_ci},
+        "gym_fresh": {"returns": fresh_test, "mean_return": fresh_mean, "ci95": fresh_ci},
         "relative_raw": (robot_mean - gym_mean) / abs(gym_mean),
         "relative_normalised": (robot_mean - RANDOM_RETURN) / (gym_mean - RANDOM_RETURN) - 1.0,
+        "fresh_relative_raw": (fresh_mean - gym_mean) / abs(gym_mean),
         "wall_s": {"record_and_data": record_wall, "train": train_wall, "total": time.monotonic() - started},
     }
     d = results["data"]
-    print(f"data: robot {d['robot_transitions']} transitions ({counts['episodes']} episodes, {d['terminated']} "
-          f"terminal, {d['truncated']} truncated, labels from the {d['labels_from']} command), behaviour mean "
-          f"{d['robot_behaviour_mean']:.1f}, {d['record_stale_command_ticks']} stale-command ticks; gym "
-          f"{d['gym_transitions']} transitions, behaviour mean {d['gym_behaviour_mean']:.1f}; "
-          f"{same_episodes} of {args.episodes} episodes with the same return")
+    print(f"data: robot log {d['robot_transitions']} transitions ({counts['episodes']} episodes, {d['terminated']} "
+          f"terminal, {d['truncated']} truncated, labels from the {d['labels_from']} command, mean return "
+          f"{d['robot_log_mean']:.1f}; the robot's own {d['robot_behaviour_mean']:.1f}), "
+          f"{d['record_stale_command_ticks']} stale-command ticks of {d['record_ticks']}; gym path (its actions "
+          f"replayed) {d['gym_transitions']} transitions, mean {d['gym_mean']:.1f}, the same step in both: "
+          f"{d['same_steps']}; the behaviour afresh on the task: {d['fresh_transitions']} transitions, mean "
+          f"{d['fresh_behaviour_mean']:.1f}")
     print(f"test ({args.test_episodes} episodes): robot path {robot_mean:.1f} +- {robot_ci:.1f} "
           f"(stale-command ticks {served['stale_command_ticks']} of {served['ticks']}); its checkpoint in one "
           f"process {results['robot_checkpoint_in_one_process']['mean_return']:.1f}; gym path {gym_mean:.1f} "
-          f"+- {gym_ci:.1f}")
+          f"+- {gym_ci:.1f}; gym path on the behaviour afresh {fresh_mean:.1f} +- {fresh_ci:.1f}")
     print(f"robot vs gym: {100 * results['relative_raw']:+.2f}% raw return, {100 * results['relative_normalised']:+.2f}% "
-          f"normalised ((R + 200) / (gym + 200)); wall {results['wall_s']['total']:.0f} s")
+          f"normalised ((R + 200) / (gym + 200)); another log of the behaviour: "
+          f"{100 * results['fresh_relative_raw']:+.2f}% raw; wall {results['wall_s']['total']:.0f} s")
+    results["within_tolerance"] = abs(results["relative_raw"]) <= args.tolerance
+    print(f"within {100 * args.tolerance:g}% of the gym path (raw return): "
+          f"{'yes' if results['within_tolerance'] else 'no'}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
-    return 0
+    return 0 if results["within_tolerance"] else 1
 
 
 if __name__ == "__main__":
