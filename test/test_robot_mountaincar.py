@@ -87,6 +87,10 @@ def record(graph: Graph, tmp_path, episodes: int, rate_hz: float, driver_factory
     assert graph.spin_until(lambda: bridge.done.done(), 60)
     graph.spin_for(0.3)  # the last messages reach the recorder
     recorder.on_shutdown()
+    for node in (driver.node, recorder, listener, bridge):  # what comes next drives the robot itself
+        graph.executor.remove_node(node)
+        graph.nodes.remove(node)
+        node.destroy_node()
     return bag, bridge.summary(), reports, driver
 
 
