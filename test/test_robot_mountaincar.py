@@ -163,3 +163,17 @@ def test_robot_mountaincar_round_trip_train_serve_drive(graph, tmp_path, capsys)
             total += float(reward)
             done = terminated or truncated
         assert result["returns"] == [total]
+
+
+def test_the_robot_reads_each_command_type_and_refuses_an_empty_array():
+    from geometry_msgs.msg import Twist, TwistStamped
+    from std_msgs.msg import Float64
+
+    from cq2l_ros.nodes.gym_bridge_node import COMMAND_TYPES, command_value
+
+    twist, stamped = Twist(), TwistStamped()
+    twist.linear.x = stamped.twist.linear.x = -0.5
+    assert [command_value(m) for m in (Float64(data=0.25), twist, stamped, Float64MultiArray(data=[1.0, 7.0]))] \
+        == [0.25, -0.5, -0.5, 1.0]
+    assert command_value(Float64MultiArray(data=[])) is None  # counted as a rejected command
+    assert "std_msgs/msg/Float64MultiArray" in COMMAND_TYPES
