@@ -192,16 +192,32 @@ def test_non_finite_float_flags_are_refused(tmp_path):
     assert result.returncode == 2 and "alpha must be a finite number" in result.stderr
 
 
-def test_a_diverging_run_stops_in_one_line_and_keeps_the_last_finite_checkpoint(tmp_path, capsys):
+def test_a_diverging_run_stops_in_one_line_and_keeps_the_last_finite_checkpoint(tmp_path, capsys, monkeypatch):
+    from cq2l_ros.optim import Adam
+
     bag, out = small_bag(tmp_path), tmp_path / "run"
     assert main(["train", bag, *TRAIN, "--steps", "10", "--alpha", "1e308", "--out", str(out)]) == 2
+    assert "alpha must be <= 100" in one_line_error(capsys)  # refused before training: it would diverge
+    adam_step = Adam.step
+
+    def diverge(on: bool) -> None:
+        """Adam's steps 1e300 times too long (the flags' ranges keep a run from this): the loss overflows."""
+        if on:
+            monkeypatch.setattr(Adam, "step", lambda self, grads, scale=1.0: adam_step(self, grads, scale * 1e300))
+        else:
+            monkeypatch.setattr(Adam, "step", adam_step)
+
+    diverge(True)
+    assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out)]) == 2
     err = one_line_error(capsys)
     assert "training diverged" in err and "no checkpoint was written" in err
     assert not (out / "checkpoint.json").exists()
+    diverge(False)
     assert main(["train", bag, *TRAIN, "--steps", "10", "--out", str(out), "--overwrite"]) == 0
     capsys.readouterr()
     saved = (out / "checkpoint.json").read_bytes()
-    assert main(["train", bag, *TRAIN, "--steps", "30", "--out", str(out), "--resume", "--alpha", "1e308"]) == 2
+    diverge(True)
+    assert main(["train", bag, *TRAIN, "--steps", "30", "--out", str(out), "--resume"]) == 2
     err = one_line_error(capsys)
     assert "training diverged" in err and "the last finite checkpoint" in err and "at 10 updates" in err
     assert (out / "checkpoint.json").read_bytes() == saved

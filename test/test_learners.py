@@ -307,19 +307,23 @@ def test_a_diverging_update_raises_before_anything_changes():
     assert all(np.array_equal(before[k], v) for k, v in learner.networks["A"].params.items())
 
 
+#: Learning rates that make any run diverge within a few updates (alpha is bounded, so it cannot).
+HUGE_RATES = {"lam": 1e300, "phi": 1e300, "nu": 1e300, "weights": 1e300}
+
+
 def test_a_diverging_run_keeps_its_last_finite_checkpoint(tmp_path):
     from cq2l_ros.checkpoint import Checkpoint
     from cq2l_ros.training import train_offline
 
     path = tmp_path / "checkpoint.json"
     with pytest.raises(DivergenceError, match="training diverged"):
-        train_offline(Learner(make_config(alpha=1e308, schedule_steps=20)), _transitions(60), 20, eval_every=0,
+        train_offline(Learner(make_config(schedule_steps=20, learning_rates=HUGE_RATES)), _transitions(60), 20, eval_every=0,
                       checkpoint_path=path, checkpoint_every=5)
     assert not path.exists()  # nothing non-finite was written
     learner = Learner(make_config(schedule_steps=10))
     train_offline(learner, _transitions(60), 10, eval_every=0, checkpoint_path=path, checkpoint_every=5)
     saved = path.read_bytes()
-    resumed, _ = Learner.resume(Checkpoint.load(path), {"alpha": 1e308, "schedule_steps": 30})
+    resumed, _ = Learner.resume(Checkpoint.load(path), {"schedule_steps": 30, "learning_rates": HUGE_RATES})
     with pytest.raises(DivergenceError):
         train_offline(resumed, _transitions(60), 30, eval_every=0, checkpoint_path=path, checkpoint_every=5)
     assert path.read_bytes() == saved and Checkpoint.load(path).metadata["updates"] == 10
