@@ -43,6 +43,13 @@ Every observation gets a command: the mapping's safe command, counted per reason
   published as ``disagreement_last`` / ``disagreement_max``);
 - ``non_finite``: a value is NaN or infinite, or the Q-values overflow.
 
+Exploration, for collecting data on the robot (``explore``, live, ``none`` by default): with
+``epsilon`` a uniformly random entry of the action table with probability ``epsilon``, with
+``boltzmann`` action ``a`` with probability proportional to ``exp(Q[a] / temperature)``; drawn
+from a generator of its own, seeded by ``seed``. It only ever replaces the greedy action of an
+observation that passed every check above: the safe command always wins. Commands whose action
+is not the greedy one are counted (``explored`` in ``/diagnostics``).
+
 ``mapping_file`` is live: a set loads and validates the new mapping (a file that does not
 load is refused with the mapping's one-line reason; the same path again reloads an edited file),
 refuses one whose observation size and action count do not fit the served model (with no model
@@ -111,6 +118,12 @@ from cq2l_ros.nodes.robot_io import (
 )
 from cq2l_ros.quantum.density import parse_noise
 
+#: How a mapped answer may leave the greedy action (``explore``).
+EXPLORATION = ("none", "epsilon", "boltzmann")
+#: The exploration generator's stream beside the shot sampler's, both from ``seed``.
+EXPLORE_STREAM = 1
+#: Bounds of the Boltzmann temperature (in the Q-values' units).
+MIN_TEMPERATURE, MAX_TEMPERATURE = 1e-6, 1e6
 REJECT_REASONS = ("no_model", "empty", "wrong_length", "non_finite", "malformed")
 #: Why a mapped observation got the safe command (see the module docstring).
 SAFE_REASONS = ("stale", "silent", "mismatch", "no_model", "disagreement", "non_finite")
@@ -213,7 +226,7 @@ class PolicyNode(Node):
               live=True, attribute="noise", convert=_noise_model, validate=_check_noise),
         Param("publish_q_values", True, "also publish q_values for each answer", live=True,
               attribute="publish_q_values"),
-        Param("seed", 0, "seed of the finite-shot sampler", minimum=0, maximum=MAX_SEED),
+        Param("seed", 0, "seed of the finite-shot sampler and of exploration", minimum=0, maximum=MAX_SEED),
         Param("diagnostics_period", 1.0, "seconds between /diagnostics messages", minimum=0.05, maximum=3600.0),
         WARN_THROTTLE,
         Param("queue_depth", 0, "observation history: 0 keeps all (every observation answered, in order), "
@@ -227,6 +240,14 @@ class PolicyNode(Node):
         Param("disagreement_threshold", math.inf, "with a mapping: the safe command when the networks' values of "
               "the greedy action differ by more than this (inf = never)", minimum=0.0, maximum=math.inf, live=True,
               attribute="disagreement_threshold"),
+        Param("explore", EXPLORATION[0], "with a mapping, for collecting data: none (the greedy action), epsilon (a "
+              "random entry of the action table with probability epsilon) or boltzmann (action a with probability "
+              "proportional to exp(Q[a] / temperature)); never instead of the safe command", choices=EXPLORATION,
+              live=True, attribute="explore"),
+        Param("epsilon", 0.1, "random-action probability of explore: epsilon", minimum=0.0, maximum=1.0, live=True,
+              attribute="epsilon"),
+        Param("temperature", 1.0, "temperature of explore: boltzmann, in the Q-values' units", minimum=MIN_TEMPERATURE,
+              maximum=MAX_TEMPERATURE, live=True, attribute="temperature"),
     )
 
     def __init__(self, **kwargs) -> None:
@@ -242,6 +263,8 @@ class PolicyNode(Node):
         #: With a mapping: its command side (``.mapping``, the table, the publisher), swapped whole.
         self.command: MappedCommand | None = None
         self.rng = np.random.default_rng(seed)
+        self.explore_rng = np.random.default_rng([seed, EXPLORE_STREAM])
+        self.explored = 0  # mapped commands whose action is not the greedy one
         self.parser = VectorParser()
         self.policy: GreedyPolicy | None = None
         self.model_info: dict = {}
@@ -612,8 +635,10 @@ class PolicyNode(Node):
                 self._answer_safe(command, "disagreement", stamp_ns, f"the networks differ by {spread:.4g} on the greedy "
                                   f"action's value (threshold {self.disagreement_threshold:g})")
             else:
-                command.publish(action, stamp_ns)
+                chosen = self._exploring(action, q) if self.explore != "none" else action
+                command.publish(chosen, stamp_ns)
                 self.commands += 1
+                self.explored += chosen != action
             if self.publish_q_values:
                 self.q_pub.publish(serialize_vector_cdr(q, "action"))
         except RCLError as err:
@@ -622,6 +647,15 @@ class PolicyNode(Node):
             return
         self.answered += 1
         self.busy_seconds += time.perf_counter() - start
+
+    def _exploring(self, greedy: int, q: np.ndarray) -> int:
+        """The action ``explore`` takes instead of ``greedy`` for Q-values ``q`` (often ``greedy`` itself)."""
+        rng = self.explore_rng
+        if self.explore == "epsilon":
+            return int(rng.integers(len(q))) if rng.random() < self.epsilon else greedy
+        z = (q - q.max()) / self.temperature  # the largest term is exp(0): no overflow
+        p = np.exp(z)
+        return int(rng.choice(len(q), p=p / p.sum()))
 
     def _answer_safe(self, command: MappedCommand, reason: str, stamp_ns: int, detail: str) -> None:
         if self.done.done():
@@ -647,6 +681,7 @@ class PolicyNode(Node):
         values.update({f"model_{k}": v for k, v in self.model_info.items()})
         if self.mapping is not None:
             values.update({"commands": self.commands, "skipped": self.inputs.skipped_total,
+                           "explore": self.explore, "explored": self.explored,
                            "disagreement_last": self.disagreement_last, "disagreement_max": self.disagreement_max,
                            "disagreement_threshold": self.disagreement_threshold})
             values.update({f"safe_{k}": v for k, v in self.safe.items()})
