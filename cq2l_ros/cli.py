@@ -1055,9 +1055,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_warmup)
     from cq2l_ros.plotting import add_parser as add_plot_parser
     from cq2l_ros.robot.cli import add_parser as add_robot_transitions_parser
+    from cq2l_ros.robot.rounds import add_parser as add_robot_rounds_parser
     from cq2l_ros.study import add_parser as add_reproduce_parser
 
     add_robot_transitions_parser(sub)
+    add_robot_rounds_parser(sub)
     add_plot_parser(sub)
     add_reproduce_parser(sub)
     return parser
