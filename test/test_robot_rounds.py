@@ -61,6 +61,9 @@ def test_two_rounds_write_their_artefacts_and_the_gate_keeps_a_worse_policy_out(
     assert second.decision == "refused" and second.served_round == 1
     assert second.candidate_score < second.served_score
     assert second.test_returns == first.test_returns and not (out / "round_2" / "test_robot.json").exists()
+    assert 0 <= first.test_stale_fraction <= 1 and 0 < first.stepwise_test_mean <= 200
+    assert (second.test_stale_fraction, second.stepwise_test_mean) == (first.test_stale_fraction,
+                                                                       first.stepwise_test_mean)
     # Every log so far is trained on, each log's held-out episodes never.
     assert second.train_transitions + second.held_out_transitions == first.log_transitions + second.log_transitions
     assert plot_rounds(records, tmp_path / "rounds.png").stat().st_size > 0

@@ -68,7 +68,7 @@ GOAL = 195.0
 CSV_FIELDS = ("round", "behaviour", "explore", "episodes", "collect_mean", "collect_std", "log_transitions",
               "train_transitions", "held_out_transitions", "updates", "candidate_score", "served_score",
               "decision", "served_round", "validation_return", "test_mean", "test_std", "test_at_max",
-              "test_episodes", "round_seconds", "wall_seconds")
+              "test_episodes", "test_stale_fraction", "stepwise_test_mean", "round_seconds", "wall_seconds")
 
 
 class RoundsError(RuntimeError):
@@ -175,6 +175,8 @@ class RoundRecord:
     test_std: float
     test_at_max: int
     test_episodes: int
+    test_stale_fraction: float  # ticks of the test play that held the previous command (an answer came late)
+    stepwise_test_mean: float | None  # the served policy on the same test episodes, one action a step (no timing)
     round_seconds: float
     wall_seconds: float
     test_returns: list[float] = field(default_factory=list)
@@ -348,7 +350,7 @@ def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[Round
     behaviour_explore = explore_parameters("epsilon", config.behaviour_epsilon)
     gate: DeploymentGate | None = None
     trains, held_outs, records = [], [], []
-    tested: dict[int, list[float]] = {}
+    tested: dict[int, dict[str, Any]] = {}  # served round -> its test play's summary
     started = time.monotonic()
     for k in range(1, config.rounds + 1):
         round_started = time.monotonic()
@@ -380,10 +382,11 @@ def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[Round
         log(f"round {k}: candidate {gate.criterion} {candidate_score} vs served "
             f"{'none' if served_score is None else f'{served_score:.4g}'}: {decision}; serving round {serving_round}")
         if serving_round not in tested:
-            tested_summary = play(config, mapping, folder, serving, explore_parameters("none", None),
-                                  config.test_episodes, protocol.TEST, config.seed, record=False)
-            tested[serving_round] = [float(r) for r in tested_summary["returns"]]
-        returns = tested[serving_round]
+            tested[serving_round] = play(config, mapping, folder, serving, explore_parameters("none", None),
+                                         config.test_episodes, protocol.TEST, config.seed, record=False)
+            tested[serving_round]["stepwise"] = stepwise_test(config, serving)
+        test = tested[serving_round]
+        returns = [float(r) for r in test["returns"]]
         write_atomic(folder / "test.json", json.dumps({"split": protocol.TEST, "seed": config.seed, "served_round":
                                                        serving_round, "returns": returns}, indent=2) + "\n")
         test_mean, test_std = _stats(returns)
@@ -396,12 +399,28 @@ def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[Round
             candidate_score=candidate_score, served_score=served_score, decision=decision,
             served_round=serving_round, validation_return=validation, test_mean=test_mean, test_std=test_std,
             test_at_max=int(sum(r >= 200 for r in returns)), test_episodes=len(returns),
+            test_stale_fraction=test["stale_command_ticks"] / max(1, test["steps"]), stepwise_test_mean=test["stepwise"],
             round_seconds=round(time.monotonic() - round_started, 1), wall_seconds=round(time.monotonic() - started, 1),
             test_returns=returns, collect_returns=[float(r) for r in collected["returns"]]))
         write_rounds(out, records, command, config)
         log(f"round {k}: test mean {test_mean:.1f} +- {test_std:.1f} over {len(returns)} episodes "
             f"({records[-1].test_at_max} at 200); {records[-1].round_seconds:.0f}s")
     return records
+
+
+def stepwise_test(config: RoundsConfig, checkpoint: Path) -> float | None:
+    """The mean return of ``checkpoint`` on the same test episodes played step by step in the gym
+    task (each step its own action: the policy without the robot's timing); None for a robot task.
+    """
+    from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+    from cq2l_ros.evaluation import evaluate_policy
+    from cq2l_ros.task import preset
+
+    if preset(config.env_id).gym_env_id is None:
+        return None
+    policy = GreedyPolicy(Checkpoint.load(checkpoint))
+    return evaluate_policy(lambda obs: int(policy.act(obs)), config.env_id, config.test_episodes, config.seed,
+                           protocol.TEST).mean
 
 
 def gate_round(gate: Any, candidate: Checkpoint, held_out: Any, version: int) -> tuple[float, float | None, bool]:
@@ -441,6 +460,9 @@ def plot_rounds(records: list[RoundRecord], path: Path, title: str = "") -> Path
         if r.decision == "refused":
             ax.annotate("gate refused", (r.round, r.test_mean), textcoords="offset points", xytext=(0, -16),
                         ha="center", fontsize=8)
+    if all(r.stepwise_test_mean is not None for r in records):
+        ax.plot(rounds, [r.stepwise_test_mean for r in records], linestyle=":", marker="x",
+                label="the same test episodes played step by step (no robot timing)")
     ax.axhline(GOAL, color="grey", linestyle="--", linewidth=1, label=f"goal {GOAL:g}")
     ax.set_xticks(rounds)
     ax.set_xlabel("round (serve, record, train on every log, gate)")
