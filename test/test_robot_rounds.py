@@ -27,14 +27,14 @@ def spoiled(checkpoint):
 def test_two_rounds_write_their_artefacts_and_the_gate_keeps_a_worse_policy_out(tmp_path, monkeypatch):
     trained = rounds.train_policy
 
-    def train_then_spoil(config, data, task, round_index):
-        checkpoint, result = trained(config, data, task, round_index)
+    def train_then_spoil(config, data, task, round_index, seed):
+        checkpoint, result = trained(config, data, task, round_index, seed)
         return (spoiled(checkpoint) if round_index == 2 else checkpoint), result
 
     monkeypatch.setattr(rounds, "train_policy", train_then_spoil)
     out = tmp_path / "rounds"
     config = RoundsConfig(out=out, mapping=rounds.default_mapping(), rounds=2, episodes_per_round=3, test_episodes=2,
-                          steps=50, rate_hz=100.0, gate_criterion="td", seed=3)
+                          steps=50, rate_hz=100.0, gate_criterion="td", seed=3, seeds_per_round=2)
     records = run_rounds(config, command="test", log=lambda line: None)
 
     # Per round: the log, the checkpoint, the gate's decision, the test returns.
@@ -46,6 +46,11 @@ def test_two_rounds_write_their_artefacts_and_the_gate_keeps_a_worse_policy_out(
         assert json.loads((folder / "test.json").read_text())["split"] == protocol.TEST
     with open(out / "rounds.csv", newline="") as f:
         rows = list(csv.DictReader(f))
+    # Two policies a round, from their own seeds; the criterion picked the round's candidate.
+    gate = json.loads((out / "round_1" / "gate.json").read_text())
+    assert gate["seeds"] == [103, 104] and len(gate["seed_scores"]) == 2
+    assert gate["candidate_score"] == max(gate["seed_scores"]) and gate["candidate_seed"] in gate["seeds"]
+    assert sorted(p.name for p in (out / "round_2" / "candidates").iterdir()) == ["seed_203.json", "seed_204.json"]
     assert [r["round"] for r in rows] == ["1", "2"] and json.loads((out / "rounds.json").read_text())["command"] == "test"
 
     first, second = records

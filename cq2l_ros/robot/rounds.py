@@ -60,13 +60,14 @@ EXPLORE_VALUE = {"none": None, "epsilon": "epsilon", "boltzmann": "temperature"}
 BEHAVIOUR_EPSILON = 0.6
 #: The PD controller's gains on (x, x_dot, theta, theta_dot): push right when their sum is positive.
 PD_GAINS = (0.0, 0.05, 1.0, 0.5)
+#: Learner seeds of round k: seed + SEED_STRIDE * k + i for the round's i-th policy.
+SEED_STRIDE = 100
 #: Seconds a node process is given to start (imports, numba's cache) and to stop (a bag is written).
 START_TIMEOUT, STOP_TIMEOUT = 120.0, 60.0
 ROUNDS_CSV, ROUNDS_JSON, ROUNDS_FIGURE = "rounds.csv", "rounds.json", "rounds.png"
-#: The return the rounds aim at on the test episodes (CartPole-v0's "solved" is 195).
-GOAL = 195.0
+
 CSV_FIELDS = ("round", "behaviour", "explore", "episodes", "collect_mean", "collect_std", "log_transitions",
-              "train_transitions", "held_out_transitions", "updates", "candidate_score", "served_score",
+              "train_transitions", "candidate_seed", "held_out_transitions", "updates", "candidate_score", "served_score",
               "decision", "served_round", "validation_return", "test_mean", "test_std", "test_at_max",
               "test_episodes", "test_stale_fraction", "stepwise_test_mean", "round_seconds", "wall_seconds")
 
@@ -143,6 +144,7 @@ class RoundsConfig:
     explore: str = "epsilon:0.1"
     behaviour_epsilon: float = BEHAVIOUR_EPSILON
     steps: int | None = None  # updates per round; None: the task's `cq2l train` default
+    seeds_per_round: int = 3  # policies trained per round; the gate's criterion picks the candidate
     learner: str = "cq2l"
     seed: int = 0
     rate_hz: float = 50.0
@@ -164,6 +166,7 @@ class RoundRecord:
     collect_std: float
     log_transitions: int
     train_transitions: int
+    candidate_seed: int
     held_out_transitions: int
     updates: int
     candidate_score: float
@@ -273,9 +276,10 @@ def play(config: RoundsConfig, mapping: Any, folder: Path, checkpoint: Path, exp
 # ---- training and the gate ---------------------------------------------------------------------
 
 
-def train_policy(config: RoundsConfig, data: Any, task: Any, round_index: int) -> tuple[Checkpoint, Any]:
+def train_policy(config: RoundsConfig, data: Any, task: Any, round_index: int, seed: int) -> tuple[Checkpoint, Any]:
     """A new policy trained on ``data`` at the task's ``cq2l train`` defaults (``config.steps``
-    updates if given); the checkpoint and the training result (its final validation return).
+    updates if given) from learner seed ``seed``; the checkpoint and the training result (its
+    final validation return).
     """
     from cq2l_ros.learners import Learner, environment_settings, make_config, task_settings
     from cq2l_ros.training import train_offline
@@ -287,9 +291,9 @@ def train_policy(config: RoundsConfig, data: Any, task: Any, round_index: int) -
 
         steps = DEFAULT_TRAIN_STEPS
     learner = Learner(make_config(config.learner, **{**settings, **task_settings(task), "schedule_steps": steps,
-                                                     "seed": config.seed + round_index}))
+                                                     "seed": seed}))
     result = train_offline(learner, data, steps, eval_every=0, eval_episodes=config.test_episodes)
-    metadata = {"learner": config.learner, "round": round_index, "dataset_description":
+    metadata = {"learner": config.learner, "round": round_index, "seed": seed, "dataset_description":
                 f"{len(data)} transitions from {round_index} robot log(s)"}
     return learner.checkpoint(metadata, include_training_state=False), result
 
@@ -333,13 +337,14 @@ def write_rounds(out: Path, records: list[RoundRecord], command: str, config: Ro
 def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[RoundRecord]:
     """Run ``config.rounds`` rounds (see the module docstring); the rows, also written to ``config.out``."""
     from cq2l_ros.data.dataset import Transitions
+    from cq2l_ros.envs import env_spec
     from cq2l_ros.robot.mapping import RobotMapping
-    from cq2l_ros.selection import DeploymentGate
+    from cq2l_ros.selection import DeploymentGate, select_checkpoint
     from cq2l_ros.task import preset
 
     mode, value = parse_explore(config.explore)
     mapping = RobotMapping.from_yaml(config.mapping)
-    task = preset(config.env_id)
+    task, spec = preset(config.env_id), env_spec(config.env_id)
     if (task.obs_dim, task.n_actions) != (mapping.obs_dim, mapping.n_actions):
         raise ValueError(f"the mapping {config.mapping} gives {mapping.obs_dim} inputs and {mapping.n_actions} "
                          f"actions, {config.env_id} has {task.obs_dim} and {task.n_actions}")
@@ -366,17 +371,24 @@ def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[Round
         trains.append(train)
         held_outs.append(held_out)
         data, judged = Transitions.join_sources(trains), Transitions.join_sources(held_outs)
-        candidate, result = train_policy(config, data, task, k)
-        candidate_path = candidate.save(folder / "checkpoint.json")
+        seeds = [config.seed + SEED_STRIDE * k + i for i in range(config.seeds_per_round)]
+        trained = [train_policy(config, data, task, k, seed) for seed in seeds]
         if gate is None:
-            gate = DeploymentGate(config.gate_criterion, candidate.metadata["learner_config"]["gamma"],
+            gate = DeploymentGate(config.gate_criterion, trained[0][0].metadata["learner_config"]["gamma"],
                                   config.gate_tolerance)
+        # The round's candidate: the best of its seeds by the gate's criterion on the same held-out episodes.
+        picked = select_checkpoint([c for c, _ in trained], judged, gate.criterion, gate.gamma, gate.fqe)
+        candidate, result = trained[picked.index]
+        candidate_path = candidate.save(folder / "checkpoint.json")
+        for (checkpoint, _), seed in zip(trained, seeds):
+            checkpoint.save(folder / "candidates" / f"seed_{seed}.json")
         candidate_score, served_score, passed = gate_round(gate, candidate, judged, k)
         if passed:
             serving, serving_round = candidate_path, k
         decision = "served" if passed else "refused"
         write_atomic(folder / "gate.json", json.dumps({
             "criterion": gate.criterion, "tolerance": gate.tolerance, "held_out_transitions": len(judged),
+            "seeds": seeds, "seed_scores": picked.scores, "candidate_seed": seeds[picked.index],
             "candidate_score": candidate_score, "served_score": served_score, "decision": decision,
             "served_round": serving_round}, indent=2) + "\n")
         log(f"round {k}: candidate {gate.criterion} {candidate_score} vs served "
@@ -395,16 +407,17 @@ def run_rounds(config: RoundsConfig, command: str = "", log=print) -> list[Round
         records.append(RoundRecord(
             round=k, behaviour=described, explore=explore_text(explore), episodes=len(collected["returns"]),
             collect_mean=collect_mean, collect_std=collect_std, log_transitions=len(train) + len(held_out),
-            train_transitions=len(data), held_out_transitions=len(judged), updates=int(candidate.metadata["updates"]),
+            train_transitions=len(data), candidate_seed=seeds[picked.index], held_out_transitions=len(judged),
+            updates=int(candidate.metadata["updates"]),
             candidate_score=candidate_score, served_score=served_score, decision=decision,
             served_round=serving_round, validation_return=validation, test_mean=test_mean, test_std=test_std,
-            test_at_max=int(sum(r >= 200 for r in returns)), test_episodes=len(returns),
+            test_at_max=int(sum(r >= spec.max_episode_steps for r in returns)), test_episodes=len(returns),
             test_stale_fraction=test["stale_command_ticks"] / max(1, test["steps"]), stepwise_test_mean=test["stepwise"],
             round_seconds=round(time.monotonic() - round_started, 1), wall_seconds=round(time.monotonic() - started, 1),
             test_returns=returns, collect_returns=[float(r) for r in collected["returns"]]))
         write_rounds(out, records, command, config)
         log(f"round {k}: test mean {test_mean:.1f} +- {test_std:.1f} over {len(returns)} episodes "
-            f"({records[-1].test_at_max} at 200); {records[-1].round_seconds:.0f}s")
+            f"({records[-1].test_at_max} at {spec.max_episode_steps}); {records[-1].round_seconds:.0f}s")
     return records
 
 
@@ -443,9 +456,9 @@ def gate_round(gate: Any, candidate: Checkpoint, held_out: Any, version: int) ->
 # ---- figure and command ------------------------------------------------------------------------
 
 
-def plot_rounds(records: list[RoundRecord], path: Path, title: str = "") -> Path:
+def plot_rounds(records: list[RoundRecord], path: Path, title: str = "", goal: float | None = None) -> Path:
     """Per round: the returns collected (exploring) and the served policy's test returns (greedy),
-    mean and standard deviation, with the goal; a refused candidate is marked.
+    mean and standard deviation, with the ``goal`` line if given; a refused candidate is marked.
     """
     from cq2l_ros.plotting import pyplot
 
@@ -463,11 +476,11 @@ def plot_rounds(records: list[RoundRecord], path: Path, title: str = "") -> Path
     if all(r.stepwise_test_mean is not None for r in records):
         ax.plot(rounds, [r.stepwise_test_mean for r in records], linestyle=":", marker="x",
                 label="the same test episodes played step by step (no robot timing)")
-    ax.axhline(GOAL, color="grey", linestyle="--", linewidth=1, label=f"goal {GOAL:g}")
+    if goal is not None:
+        ax.axhline(goal, color="grey", linestyle="--", linewidth=1, label=f"solved ({goal:g})")
     ax.set_xticks(rounds)
     ax.set_xlabel("round (serve, record, train on every log, gate)")
     ax.set_ylabel("episode return")
-    ax.set_ylim(0, 210)
     ax.set_title(title or "rounds on the simulated robot", fontsize=10)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
@@ -483,7 +496,7 @@ def cmd_robot_rounds(args: argparse.Namespace) -> int:
     from cq2l_ros.cli import CliError
     from cq2l_ros.robot.mapping import MappingError
 
-    for name in ("rounds", "episodes_per_round", "test_episodes"):
+    for name in ("rounds", "episodes_per_round", "test_episodes", "seeds_per_round"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')} must be >= 1")
     if args.steps is not None and args.steps < 1:
@@ -496,6 +509,7 @@ def cmd_robot_rounds(args: argparse.Namespace) -> int:
                           rounds=args.rounds, episodes_per_round=args.episodes_per_round,
                           test_episodes=args.test_episodes, explore=args.explore,
                           behaviour_epsilon=args.behaviour_epsilon, steps=args.steps, seed=args.seed,
+                          seeds_per_round=args.seeds_per_round,
                           rate_hz=args.rate_hz, gate_criterion=args.gate_criterion, gate_tolerance=args.gate_tolerance)
     command = "cq2l " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["robot-rounds"] else ""
     try:
@@ -506,7 +520,9 @@ def cmd_robot_rounds(args: argparse.Namespace) -> int:
     except RoundsError as err:
         print(f"cq2l robot-rounds: error: {err}", file=sys.stderr)
         return 1
-    figure = plot_rounds(records, config.out / ROUNDS_FIGURE)
+    from cq2l_ros.envs import env_spec
+
+    figure = plot_rounds(records, config.out / ROUNDS_FIGURE, goal=env_spec(config.env_id).solved_return)
     last = records[-1]
     print(f"{len(records)} rounds: test mean {', '.join(f'{r.test_mean:.1f}' for r in records)} "
           f"(served: {', '.join(str(r.served_round) for r in records)}); {last.wall_seconds:.0f}s; "
@@ -544,6 +560,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--behaviour-epsilon", type=float, default=BEHAVIOUR_EPSILON,
                    help=f"random-action probability of round 1's PD controller (default {BEHAVIOUR_EPSILON})")
     p.add_argument("--steps", type=int, default=None, help="updates per round (default: the task's cq2l train default)")
+    p.add_argument("--seeds-per-round", type=int, default=3, help="policies trained per round, each from its own "
+                   "learner seed; the gate's criterion on the held-out episodes picks the round's candidate (default 3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rate-hz", type=float, default=50.0, help="the robot's control rate (default 50, real time)")
     p.add_argument("--gate-criterion", choices=CRITERIA, default="fqe")
