@@ -62,7 +62,7 @@ FULL = {"log_episodes": 80, "test_episodes": 25, "steps": None}
 QUICK = {"log_episodes": 4, "test_episodes": 2, "steps": 100}
 COLUMNS = ["rep", "load", "log_episodes", "driver_mean", "driver_max", "driver_failures", "driver_truncations",
            "info_episodes", "info_mean", "info_max", "info_terminated", "info_truncated", "agree", "transitions",
-           "wrong_labels_pct", "windows_without_command", "windows_with_several", "gaps", "train_s",
+           "labels_compared", "wrong_labels_pct", "windows_without_command", "windows_with_several", "gaps", "train_s",
            "test_episodes", "test_mean", "test_at_190", "test_at_200", "wall_s"]
 
 
@@ -184,7 +184,8 @@ def repetition(rep: int, workdir: Path, sizes: dict, load: bool) -> dict:
                              "--json"], workdir / "robot_transitions.log"))
     info = json.loads(cq2l(["info", str(transitions_bag), "--json"], workdir / "info.log"))
     data = read_bag(transitions_bag).transitions
-    wrong, compared = wrong_labels(data, {key(s): a for s, a in truth["truth"]})
+    # The transitions bag holds float32 (Float32MultiArray rows): the driver's states rounded alike.
+    wrong, compared = wrong_labels(data, {key(np.asarray(s, dtype=np.float32)): a for s, a in truth["truth"]})
     train_args = ["train", str(transitions_bag), "--out", str(workdir / "run")]
     if sizes["steps"] is not None:
         train_args += ["--steps", str(sizes["steps"])]
@@ -200,7 +201,7 @@ def repetition(rep: int, workdir: Path, sizes: dict, load: bool) -> dict:
         "info_episodes": info["episodes"], "info_mean": round(info["mean_return"], 2), "info_max": info["max_return"],
         "info_terminated": info["terminated"], "info_truncated": info["truncated"],
         "agree": int(agreement(info, truth)), "transitions": built["transitions"],
-        "wrong_labels_pct": round(100.0 * wrong / max(1, compared), 3),
+        "labels_compared": compared, "wrong_labels_pct": round(100.0 * wrong / max(1, compared), 3),
         "windows_without_command": built["windows_without_command"],
         "windows_with_several": built["windows_with_several"], "gaps": built["gaps"],
         "train_s": round(train_s, 1), "test_episodes": len(scores), "test_mean": round(float(np.mean(scores)), 2),

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,7 +71,7 @@ class CartPole:
 
 
 def pd_force(state: np.ndarray, rng: np.random.Generator, epsilon: float) -> float:
-    """An epsilon-random PD controller: mean episode length around 80 at epsilon 0.3."""
+    """An epsilon-random PD controller: mean episode length around 80 at epsilon 0.62 (about 195 at 0.3)."""
     if rng.random() < epsilon:
         return float(rng.choice([-FORCE, FORCE]))
     return FORCE if state[2] + 0.5 * state[3] + 0.05 * state[1] > 0 else -FORCE
@@ -247,8 +248,10 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int, echo: 
         score_pub.publish(Float32(data=1.0))
         end_pub.publish(Bool(data=bool(failed or limit)))
         if status["episode"] >= episodes:
-            with open(truth_file, "w") as out:
+            # Whole or not at all: a reader waits for the file, and a stop may come mid-write.
+            with open(truth_file + ".partial", "w") as out:
                 json.dump(truth, out)
+            os.replace(truth_file + ".partial", truth_file)
 
     node.create_timer(1.0 / rate_hz, tick)
     try:
