@@ -16,7 +16,11 @@ One repetition, every piece in its own process over real DDS (a ROS domain of th
    against the force the driver applied at each tick (``wrong_labels``).
 4. ``cq2l train TRANSITIONS --out RUN`` at the defaults.
 5. ``policy_node`` with ``checkpoint`` and ``mapping_file`` drives the driver for 25 test
-   episodes, on a driver seed the log never used; the driver's returns are the score.
+   episodes, on a driver seed the log never used; the driver's returns are the score. Beside it,
+   two figures that say where a shortfall comes from: ``reference_mean``, the same checkpoint
+   played greedily on the same starts in this process (the rig's physics, no DDS), and
+   ``not_greedy_pct``, the share of the test driver's ticks that applied another push than the
+   greedy action of their state (an answer that missed its tick, a safe command).
 
 ``--load`` runs a CPU hog (a busy loop, ``nice -n 10`` relative to this process) on one core
 beside the whole repetition; ``--quick`` is a smoke run (4 log episodes, 100 updates, 2 test
@@ -63,7 +67,8 @@ QUICK = {"log_episodes": 4, "test_episodes": 2, "steps": 100}
 COLUMNS = ["rep", "load", "log_episodes", "driver_mean", "driver_max", "driver_failures", "driver_truncations",
            "info_episodes", "info_mean", "info_max", "info_terminated", "info_truncated", "agree", "transitions",
            "labels_compared", "wrong_labels_pct", "windows_without_command", "windows_with_several", "gaps", "train_s",
-           "test_episodes", "test_mean", "test_at_190", "test_at_200", "wall_s"]
+           "test_episodes", "test_mean", "test_at_190", "test_at_200",
+           "reference_mean", "reference_at_190", "not_greedy_pct", "wall_s"]
 
 
 def start(args: list[str], log: Path) -> subprocess.Popen:
@@ -161,6 +166,42 @@ def serve_and_test(workdir: Path, checkpoint: Path, episodes: int, seed: int) ->
     return json.loads(truth.read_text())
 
 
+def reference_play(checkpoint: Path, seed: int, episodes: int) -> list[float]:
+    """The checkpoint's greedy policy on the test driver's own starts (its seed), in this process:
+    the rig's physics with no DDS, no latency, no safe command. The test score minus this is
+    what serving over DDS cost.
+    """
+    from rig_driver import FORCE, CartPole
+
+    from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+
+    policy = GreedyPolicy(Checkpoint.load(checkpoint))
+    robot = CartPole(np.random.default_rng(seed))  # the driver's seed draws only its resets
+    returns: list[float] = []
+    while len(returns) < episodes:
+        steps, end = 0, False
+        while not end:
+            action = int(np.argmax(policy.q_values(np.asarray(robot.state, dtype=np.float64))))
+            failed, limit = robot.step(FORCE if action else -FORCE)
+            steps, end = steps + 1, failed or limit
+        returns.append(float(steps))
+        robot.reset()
+    return returns
+
+
+def not_greedy(checkpoint: Path, truth: dict) -> float:
+    """Share of the test driver's ticks that applied another push than the greedy action of the
+    state they started from (late answers held over, safe commands; a zero push counts as left).
+    """
+    from cq2l_ros.checkpoint import Checkpoint, GreedyPolicy
+
+    policy = GreedyPolicy(Checkpoint.load(checkpoint))
+    states = np.asarray([s for s, _ in truth["truth"]], dtype=np.float64)
+    applied = np.asarray([a for _, a in truth["truth"]])
+    greedy = np.argmax(policy.q_values(states), axis=1)
+    return float(np.mean(greedy != applied)) if len(applied) else 0.0
+
+
 def agreement(info: dict, truth: dict) -> bool:
     """``cq2l info``'s episodes, returns, terminals and truncations are the driver's own."""
     returns = truth["returns"]
@@ -192,8 +233,10 @@ def repetition(rep: int, workdir: Path, sizes: dict, load: bool) -> dict:
     trained = time.monotonic()
     cq2l(train_args, workdir / "train.log")
     train_s = time.monotonic() - trained
-    test = serve_and_test(workdir, workdir / "run" / "checkpoint.json", sizes["test_episodes"], test_seed)
+    checkpoint = workdir / "run" / "checkpoint.json"
+    test = serve_and_test(workdir, checkpoint, sizes["test_episodes"], test_seed)
     scores = test["returns"]
+    reference = reference_play(checkpoint, test_seed, sizes["test_episodes"])
     return {
         "rep": rep, "load": int(load), "log_episodes": len(truth["returns"]),
         "driver_mean": round(float(np.mean(truth["returns"])), 2), "driver_max": max(truth["returns"]),
@@ -206,13 +249,16 @@ def repetition(rep: int, workdir: Path, sizes: dict, load: bool) -> dict:
         "windows_with_several": built["windows_with_several"], "gaps": built["gaps"],
         "train_s": round(train_s, 1), "test_episodes": len(scores), "test_mean": round(float(np.mean(scores)), 2),
         "test_at_190": sum(s >= 190 for s in scores), "test_at_200": sum(s >= 200 for s in scores),
+        "reference_mean": round(float(np.mean(reference)), 2), "reference_at_190": sum(s >= 190 for s in reference),
+        "not_greedy_pct": round(100.0 * not_greedy(checkpoint, test), 3),
         "wall_s": round(time.monotonic() - began, 1),
     }
 
 
 def print_table(rows: list[dict]) -> None:
     shown = ["rep", "load", "driver_mean", "info_mean", "info_episodes", "agree", "wrong_labels_pct", "train_s",
-             "test_mean", "test_at_190", "test_at_200", "wall_s"]
+             "test_mean", "test_at_190", "test_at_200",
+           "reference_mean", "reference_at_190", "not_greedy_pct", "wall_s"]
     print(" | ".join(shown))
     for row in rows:
         print(" | ".join(str(row[c]) for c in shown))
