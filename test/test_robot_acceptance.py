@@ -43,5 +43,7 @@ def test_the_quick_acceptance_run_leaves_every_artefact_and_info_agrees_with_the
     assert built["resets"] == 4
     rows = list(csv.DictReader((tmp_path / "robot_acceptance.csv").open()))
     assert len(rows) == 1 and rows[0]["agree"] == "1" and rows[0]["test_episodes"] == "2"
+    assert 0 <= float(rows[0]["not_greedy_pct"]) <= 100 and 1 <= float(rows[0]["reference_mean"]) <= 200
+    assert int(rows[0]["labels_compared"]) == built["transitions"]  # every label checked against the driver's
     assert len(json.loads((rep / "test_truth.json").read_text())["returns"]) == 2
     assert "test_mean" in proc.stdout and "agree" in proc.stdout
