@@ -493,18 +493,18 @@ def plot_rounds(records: list[RoundRecord], path: Path, title: str = "", goal: f
 
 def cmd_robot_rounds(args: argparse.Namespace) -> int:
     """`cq2l robot-rounds`: run the rounds and write their table and figure."""
-    from cq2l_ros.cli import CliError
+    from cq2l_ros.errors import Cq2lError
     from cq2l_ros.robot.mapping import MappingError
 
     for name in ("rounds", "episodes_per_round", "test_episodes", "seeds_per_round"):
         if getattr(args, name) < 1:
-            raise CliError(f"--{name.replace('_', '-')} must be >= 1")
+            raise Cq2lError(f"--{name.replace('_', '-')} must be >= 1")
     if args.steps is not None and args.steps < 1:
-        raise CliError("--steps must be >= 1")
+        raise Cq2lError("--steps must be >= 1")
     if not 0.0 <= args.behaviour_epsilon <= 1.0:
-        raise CliError("--behaviour-epsilon must be in [0, 1]")
+        raise Cq2lError("--behaviour-epsilon must be in [0, 1]")
     if not 0.0 < args.rate_hz <= 1000.0:
-        raise CliError("--rate-hz must be in (0, 1000]")
+        raise Cq2lError("--rate-hz must be in (0, 1000]")
     config = RoundsConfig(out=Path(args.out), mapping=Path(args.mapping or default_mapping()), env_id=args.env,
                           rounds=args.rounds, episodes_per_round=args.episodes_per_round,
                           test_episodes=args.test_episodes, explore=args.explore,
@@ -516,7 +516,7 @@ def cmd_robot_rounds(args: argparse.Namespace) -> int:
         parse_explore(config.explore)
         records = run_rounds(config, command, log=lambda line: print(f"cq2l robot-rounds: {line}", file=sys.stderr))
     except (ValueError, MappingError) as err:
-        raise CliError(str(err)) from None
+        raise Cq2lError(str(err)) from None
     except RoundsError as err:
         print(f"cq2l robot-rounds: error: {err}", file=sys.stderr)
         return 1
