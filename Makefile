@@ -69,4 +69,4 @@ experiments: $(STAMP)
 	$(BIN)/python scripts/experiments.py
 
 clean:
-	rm -rf $(VENV) $(TFQ_VENV) build install log .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(TFQ_VENV) build install log .pytest_cache .ruff_cache .mypy_cache
