@@ -1075,6 +1075,14 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return 0
 
 
+def interrupted() -> int:
+    """Exit code 130 for a handled Ctrl-C, also when it landed while numba compiled a kernel."""
+    from cq2l_ros.quantum.backend import forget_caught_interrupt
+
+    forget_caught_interrupt()
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``cq2l`` console script."""
     parser = build_parser()
@@ -1086,14 +1094,14 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"cq2l {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return interrupted()
     except SystemError as err:
         from cq2l_ros.quantum.backend import raised_by_interrupt
 
         if not raised_by_interrupt(err):
             raise
         print(f"cq2l {args.command}: interrupted", file=sys.stderr)  # Ctrl-C inside a compiled kernel
-        return 130
+        return interrupted()
     except BrokenPipeError:
         os._exit(1)
 

@@ -99,3 +99,38 @@ def test_sigint_during_training_stops_trainer_node_cleanly(tmp_path, attempt):
     out, _ = interrupt_after(proc, proc.stdout, "trainer ready", 1.0 + 0.43 * attempt)  # well inside training
     assert proc.returncode == 0, out[-2000:]
     assert "Traceback" not in out
+
+
+# Ctrl-C while numba compiles or loads a kernel lands inside an ``exec`` of generated source:
+# CPython then marks the interrupt unhandled although the caller catches it, and a process
+# started as ``python -m`` ends by raising SIGINT again after a normal shutdown. Both entry points
+# must keep their exit code.
+NODE_INTERRUPTED_IN_EXEC = """
+import rclpy.node
+from cq2l_ros.nodes.common import run
+
+class Node(rclpy.node.Node):
+    def __init__(self):
+        super().__init__("interrupted_in_exec")
+        self.create_timer(0.01, lambda: exec("raise KeyboardInterrupt"))
+
+raise SystemExit(run(Node, ["interrupted_in_exec"]))
+"""
+
+CLI_INTERRUPTED_IN_EXEC = """
+import cq2l_ros.cli as cli
+
+cli.cmd_info = lambda args: exec("raise KeyboardInterrupt")
+raise SystemExit(cli.main(["info", "x"]))
+"""
+
+
+@pytest.mark.parametrize("script, code, message", [(NODE_INTERRUPTED_IN_EXEC, 0, ""),
+                                                   (CLI_INTERRUPTED_IN_EXEC, 130, "cq2l info: interrupted")])
+def test_an_interrupt_caught_from_generated_code_keeps_the_exit_code(tmp_path, script, code, message):
+    (tmp_path / "interrupted_in_exec.py").write_text(script)
+    proc = subprocess.run([sys.executable, "-m", "interrupted_in_exec"], capture_output=True, text=True, timeout=120,
+                          stdin=subprocess.DEVNULL, preexec_fn=default_sigint, cwd=tmp_path)
+    assert proc.returncode == code, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and proc.stderr.strip().endswith(message)
+

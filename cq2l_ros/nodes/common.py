@@ -22,7 +22,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
-from cq2l_ros.quantum.backend import raised_by_interrupt
+from cq2l_ros.quantum.backend import forget_caught_interrupt, raised_by_interrupt
 
 #: What rclpy raises when a signal shuts the context down while the executor builds its wait set.
 RCLError = _rclpy.RCLError
@@ -519,5 +519,6 @@ def run(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
             code = code or int(getattr(node, "exit_code", 0))
             node.destroy_node()
         rclpy.try_shutdown()
+    forget_caught_interrupt()  # a Ctrl-C handled above ends the process with ``code``, not SIGINT
     return code
 

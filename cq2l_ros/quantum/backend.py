@@ -65,6 +65,18 @@ def raised_by_interrupt(err: BaseException) -> bool:
     return seen > 0 and isinstance(err, KeyboardInterrupt)
 
 
+def forget_caught_interrupt() -> None:
+    """Let a process that has handled Ctrl-C end with the exit code it returns.
+
+    CPython marks a ``KeyboardInterrupt`` that leaves an ``exec`` or ``eval`` of a string (numba
+    builds its wrappers that way while it compiles or loads a kernel) as unhandled, even when a
+    caller catches it; after a normal shutdown the interpreter then ends the process by raising
+    SIGINT again (exit status -2, or 130 in a shell, with no message). Each string it runs
+    clears that mark first: call this once an interrupt has been handled.
+    """
+    exec("")  # noqa: S102 - an empty module: the mark is cleared, nothing runs
+
+
 def warmup() -> dict[str, float]:
     """Compile the kernels a training run, a sweep and a served policy use (or load them from
     numba's on-disk cache), so that no run pays the compile: call it once at install time.
