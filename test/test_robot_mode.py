@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -73,14 +74,65 @@ class Driver:
         self.sent += 1
 
 
+class SimClock:
+    """A /clock of the test's own, for nodes with ``use_sim_time``: a robot bridge on it ticks
+    only when the test says, so a test does not depend on the machine's speed.
+    """
+
+    def __init__(self, graph: Graph) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+
+        self.graph, self.now_ns = graph, 0
+        self.pub = graph.node("sim_clock").create_publisher(Clock, "/clock", QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE))
+
+    def publish(self, step_ns: int) -> None:
+        from builtin_interfaces.msg import Time
+        from rosgraph_msgs.msg import Clock
+
+        self.now_ns += step_ns
+        self.pub.publish(Clock(clock=Time(sec=self.now_ns // 10**9, nanosec=self.now_ns % 10**9)))
+
+    def drive(self, bridge, matched: Callable[[], bool], answered: Callable[[], bool], timeout: float = 120.0) -> None:
+        """Tick ``bridge`` period by period until it is done, each tick only once ``answered()``
+        (its newest state answered, the answer received): every tick has a fresh command. First
+        ``matched()``: each writer of the loop knows its readers, so no sample is lost to discovery.
+        """
+        assert self.graph.spin_until(lambda: self.pub.get_subscription_count() > 0 and matched())
+        period_ns, deadline = round(1e9 / bridge.rate), time.monotonic() + timeout
+        while not bridge.done.done():
+            assert time.monotonic() < deadline, bridge.summary()
+            assert self.graph.spin_until(answered), bridge.summary()
+            ticks = bridge.ticks + bridge.waiting_states
+            self.publish(period_ns)
+            assert self.graph.spin_until(
+                lambda n=ticks: bridge.ticks + bridge.waiting_states > n or bridge.done.done()), bridge.summary()
+
+
+def stamp_of_msg(msg) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
 def test_robot_bridge_publishes_joint_states_and_applies_the_newest_command(graph, tmp_path):
     from cq2l_ros.nodes.gym_bridge_node import GymBridgeNode
 
     driver = Driver(graph, lean)
     summary_file = tmp_path / "summary.json"
+    # On sim time, ticked only when the driver has answered: the test does not depend on the
+    # machine's speed (the robot's own command timeout is on the wall clock: off here).
     bridge = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
-        interface="robot", episodes=2, rate_hz=50.0, summary_file=str(summary_file))))
-    assert graph.spin_until(lambda: bridge.done.done(), 30)
+        interface="robot", episodes=2, rate_hz=50.0, summary_file=str(summary_file), use_sim_time=True,
+        command_timeout=0.0)))
+
+    def matched() -> bool:
+        return bridge.joint_pub.get_subscription_count() == 1 == driver.pub.get_subscription_count()
+
+    def answered() -> bool:
+        return bridge.state_stamp_ns is None or (bool(driver.states) and bridge.commands == driver.sent
+                                                 and stamp_of_msg(driver.states[-1]) == bridge.state_stamp_ns)
+
+    SimClock(graph).drive(bridge, matched, answered)
     graph.spin_for(0.2)
     summary = json.loads(summary_file.read_text())
     assert summary["interface"] == "robot" and summary["episodes"] == 2 and summary["rate_hz"] == 50.0
@@ -94,15 +146,16 @@ def test_robot_bridge_publishes_joint_states_and_applies_the_newest_command(grap
     np.testing.assert_allclose(first.velocity, [x_dot, theta_dot])
     stamps = [s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in driver.states]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
-    assert abs(stamps[-1] - bridge.get_clock().now().nanoseconds) < 5 * 10**9  # the node clock
+    assert stamps[-1] == bridge.get_clock().now().nanoseconds  # the node clock: sim time
     assert driver.episodes == [0, 1]
     assert driver.returns == summary["returns"]
-    # An episode in which every tick had a fresh command is the controller played step by step.
-    direct = play_directly(lean, 2)
-    fresh = [i for i, stale in enumerate(summary["stale_ticks_per_episode"]) if stale == 0]
-    assert fresh, summary  # at 50 Hz an answer takes far less than a tick
-    assert [summary["returns"][i] for i in fresh] == [direct[i] for i in fresh]
-    assert summary["commands"] > 0 and summary["latency_p50_ms"] > 0
+    # Every tick had a fresh command: the controller played step by step, one command per step.
+    assert summary["stale_ticks_per_episode"] == [0, 0] and summary["stale_command_ticks"] == 0, summary
+    assert summary["returns"] == play_directly(lean, 2)
+    # One command per state published (the start state, then each step's and the second episode's
+    # start state) but the final one, answered after the bridge had finished.
+    assert summary["commands"] == summary["waiting_states"] + summary["steps"], summary
+    assert summary["latency_p50_ms"] == 0.0  # answered within the tick, measured on the node clock
     assert summary["ticks"] == summary["steps"] + 2  # a reset and a start tick between the two episodes
 
 
@@ -295,24 +348,41 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path, 
     # The policy and the robot exist (their publishers are in the graph) but do not run until the
     # recorder is subscribed to all three topics, as one starts `ros2 bag record` before driving:
     # it subscribes a topic only once a publisher of it is there, and would miss the first steps.
+    # All three on a sim clock the test ticks only once the policy's answer to the newest state
+    # and both are recorded: a run that does not depend on the machine's speed.
     node = PolicyNode(context=graph.context, parameter_overrides=params(
-        mapping_file=MAPPING, checkpoint=str(first.save(tmp_path / "first.json"))))
-    bridge = GymBridgeNode(context=graph.context, parameter_overrides=params(interface="robot", episodes=2,
-                                                                             rate_hz=100.0))
+        mapping_file=MAPPING, checkpoint=str(first.save(tmp_path / "first.json")), use_sim_time=True))
+    bridge = GymBridgeNode(context=graph.context, parameter_overrides=params(
+        interface="robot", episodes=2, rate_hz=100.0, use_sim_time=True, command_timeout=0.0))
     bag = tmp_path / "robot_bag"
     recorder = graph.add(BagRecorderNode(context=graph.context, parameter_overrides=params(
-        output=str(bag), topics=["joint_states", "cmd", "episode"], obs_dim=4, n_actions=2)))
+        output=str(bag), topics=["joint_states", "cmd", "episode"], obs_dim=4, n_actions=2, use_sim_time=True)))
     # Also the latched episode 0 first: recorded after a state it would mark a reset inside episode 0.
     assert graph.spin_until(lambda: len(recorder.subscribed) == 3 and recorder.counts["/episode"] == 1 and all(
         s.get_publisher_count() > 0 for s in recorder.subscriptions if s.topic_name in recorder.subscribed))
     graph.add(node)
     graph.add(bridge)
-    assert graph.spin_until(lambda: bridge.done.done(), 30)
+    clock = SimClock(graph)
+
+    def answered_and_recorded() -> bool:
+        if bridge.state_stamp_ns is None:
+            return True
+        states = bridge.waiting_states + bridge.steps + bridge.episode - (bridge.resetting is not None)
+        return (node.answered_stamp_ns == bridge.state_stamp_ns and bridge.commands == node.commands
+                and recorder.counts["/cmd"] == node.commands and recorder.counts["/joint_states"] == states)
+
+    clock.drive(bridge, lambda: bridge.joint_pub.get_subscription_count() == 2 == node.command.publisher.get_subscription_count(),
+                answered_and_recorded)
     # The robot stopped: the policy's watchdog sends the safe command once, and the log has it too.
+    for _ in range(20):  # 0.2 s of sim time, twice the mapping's max_age
+        clock.publish(10**7)
+        graph.spin_for(0.01)
     assert graph.spin_until(lambda: node.safe["silent"] == 1, 5)
     summary = bridge.summary()
-    # Played step by step that policy makes 164 and 77 on these episodes (random play: about 22);
-    # a stale tick (the last command held once more) changes little.
+    # Every tick had its own answer: the policy played step by step (random play: about 22).
+    assert summary["stale_command_ticks"] == 0, summary
+    first_policy = GreedyPolicy(first)
+    assert summary["returns"] == play_directly(lambda s: 2.0 * first_policy.act(np.asarray(s)) - 1.0, 2)
     assert summary["mean_return"] >= 50, summary["returns"]
     # A state may be dropped on the way (the policy reads the newest only), never answered unsafely.
     # (A machine stalled beyond max_age in the run gets the safe command then too: silent.)
