@@ -424,14 +424,17 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path, 
     publisher = graph.node("trainer").create_publisher(String, "cq2l/policy_model", MODEL_QOS)
     publisher.publish(String(data=second.to_json(include_training_state=False)))
     assert graph.spin_until(lambda: node.models_loaded == 2)
+    readers_of_cmd, answered_before = node.command.publisher.get_subscription_count(), node.commands
     again = graph.add(GymBridgeNode(context=graph.context, parameter_overrides=params(
-        interface="robot", episodes=1, rate_hz=100.0, seed=1)))
-    assert graph.spin_until(lambda: again.done.done(), 30)
+        interface="robot", episodes=1, rate_hz=100.0, seed=1, use_sim_time=True, command_timeout=0.0)))
+    clock.drive(again, lambda: again.joint_pub.get_subscription_count() == bridge.joint_pub.get_subscription_count()
+                and node.command.publisher.get_subscription_count() == readers_of_cmd + 1,
+                lambda: again.state_stamp_ns is None or (node.answered_stamp_ns == again.state_stamp_ns
+                                                         and again.commands == node.commands - answered_before))
     result = again.summary()
-    assert result["episodes"] == 1 and again.exit_code == 0
-    if result["stale_command_ticks"] == 0:  # every step its own answer: the served model, step by step
-        policy = GreedyPolicy(second)
-        assert result["returns"] == play_directly(lambda s: 2.0 * policy.act(np.asarray(s)) - 1.0, 1, seed=1)
+    assert result["episodes"] == 1 and again.exit_code == 0 and result["stale_command_ticks"] == 0
+    policy = GreedyPolicy(second)  # every step its own answer: the served model, step by step
+    assert result["returns"] == play_directly(lambda s: 2.0 * policy.act(np.asarray(s)) - 1.0, 1, seed=1)
 
 
 @pytest.mark.parametrize("env_id, joints", [("Acrobot-v1", ["shoulder", "elbow"]), ("MountainCar-v0", ["car"])])
