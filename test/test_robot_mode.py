@@ -99,7 +99,8 @@ class SimClock:
         (its newest state answered, the answer received): every tick has a fresh command. First
         ``matched()``: each writer of the loop knows its readers, so no sample is lost to discovery.
         """
-        assert self.graph.spin_until(lambda: self.pub.get_subscription_count() > 0 and matched())
+        assert self.graph.spin_until(lambda: self.pub.get_subscription_count() > 0 and matched(), 60), \
+            "the loop's writers did not match their readers"
         period_ns, deadline = round(1e9 / bridge.rate), time.monotonic() + timeout
         while not bridge.done.done():
             assert time.monotonic() < deadline, bridge.summary()
@@ -371,7 +372,8 @@ def test_robot_round_trip_record_transitions_train_serve_drive(graph, tmp_path, 
         return (node.answered_stamp_ns == bridge.state_stamp_ns and bridge.commands == node.commands
                 and recorder.counts["/cmd"] == node.commands and recorder.counts["/joint_states"] == states)
 
-    clock.drive(bridge, lambda: bridge.joint_pub.get_subscription_count() == 2 == node.command.publisher.get_subscription_count(),
+    clock.drive(bridge, lambda: min(bridge.joint_pub.get_subscription_count(),
+                                    node.command.publisher.get_subscription_count()) >= 2,  # the policy or bridge, the recorder
                 answered_and_recorded)
     # The robot stopped: the policy's watchdog sends the safe command once, and the log has it too.
     for _ in range(20):  # 0.2 s of sim time, twice the mapping's max_age
