@@ -64,3 +64,16 @@ def raised_by_interrupt(err: BaseException) -> bool:
     while isinstance(link, SystemError) and seen < 100:
         link, seen = link.__cause__, seen + 1
     return seen > 0 and isinstance(link, KeyboardInterrupt)
+
+
+def forget_caught_interrupt() -> None:
+    """Let a process that has handled Ctrl-C end with the exit code it returns.
+
+    CPython marks a ``KeyboardInterrupt`` that leaves an ``exec`` or ``eval`` of a string (numba
+    builds its wrappers that way while it compiles or loads a kernel) as unhandled, even when a
+    caller catches it; after a normal shutdown the interpreter then ends the process by raising
+    SIGINT again (exit status -2, or 130 in a shell, with no message). Each string it runs
+    clears that mark first: call this once an interrupt has been handled.
+    """
+    exec("")  # noqa: S102 - an empty module: the mark is cleared, nothing runs
+
