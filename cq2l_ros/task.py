@@ -14,9 +14,9 @@ A task file (YAML; only ``obs_dim`` and ``n_actions`` are required)::
     n_actions: 5
     n_qubits: 7               # default: obs_dim, at most 8
     n_layers: 5               # default 5
-    observables: [[0], [1], [2], [3], [4]]   # default: the rule below
+    observables: [[0], [1], [2], [3], [4]]   # default: the rule below (or: blocks, ring)
     encoding: linear          # linear: RX(lam*s); arctan: RX(arctan(lam*s))
-    input_scale: data         # data (default): 1/std of each input over the training data;
+    input_scale: data         # data (default): 1/(3 std) of each input over the training data;
                               # none: no scaling; or one positive number per input
     preset: CartPole-v0       # instead of all of the above: a gym task's spec (keys given override it)
 
@@ -28,15 +28,26 @@ Derived defaults (``task_for``), documented here once:
   ``l`` uploads group ``l mod k`` (qubit ``q`` gets input ``(l mod k) * n_qubits + q``; a padded
   slot gets no rotation). So each input is re-uploaded every ``k`` layers; ``n_layers`` is
   raised to ``k`` if it is smaller, so every input is uploaded at least once.
-- **Observables**: action ``a`` reads the product of Pauli Z over ``w`` consecutive qubits of
-  the ring starting at qubit ``a mod n``, with ``w = a // n + 1``: the first ``n`` actions read
-  ``Z_0 .. Z_{n-1}``, the next ``n`` the neighbouring pairs ``Z_q Z_{q+1}``, then triples, up to
-  all ``n`` qubits (``n * (n - 1) + 1`` distinct observables at most; more actions need more
-  qubits).
+- **Observables** (``default_observables``): with at most as many actions as qubits, the
+  qubits are split into ``n_actions`` consecutive blocks as equal as possible (the first
+  ``n mod n_actions`` blocks one qubit longer) and action ``a`` reads the product of Pauli Z over
+  block ``a`` (``block_observables``): 4 qubits and 2 actions read ``Z0 Z1`` and ``Z2 Z3`` (the
+  paper's CartPole readout), 6 and 3 read ``Z0 Z1``, ``Z2 Z3``, ``Z4 Z5``, 4 and 3 read ``Z0 Z1``,
+  ``Z2``, ``Z3``, as many actions as qubits read ``Z0 .. Z_{n-1}``. With more actions than
+  qubits, the ring rule (``ring_observables``): action ``a`` reads the Z product over ``w``
+  consecutive qubits of the ring starting at qubit ``a mod n``, with ``w = a // n + 1``: the
+  first ``n`` actions read ``Z_0 .. Z_{n-1}``, the next ``n`` the neighbouring pairs
+  ``Z_q Z_{q+1}``, then triples, up to all ``n`` qubits (``n * (n - 1) + 1`` distinct observables
+  at most; more actions need more qubits); 2 qubits and 3 actions read ``Z0``, ``Z1``, ``Z0 Z1``.
+  A task file picks a rule by name (``observables: blocks`` or ``observables: ring``; the ring
+  rule for every action count was the default before the blocks) or lists each action's qubits.
 - **Input scaling**: for a task that is not a preset, ``input_scale`` is taken from the data
-  (``scale_from_data``: ``1 / std`` of each input, 1 for a constant input), applied before the
-  encoding and stored in the checkpoint, so inputs in raw units (metres, rad/s, millimetres)
-  start at angles of order one. Presets use no scaling (the paper's circuits).
+  (``scale_from_data``: ``1 / (3 std)`` of each input, 1 for a constant input), applied before
+  the encoding and stored in the checkpoint, so inputs in raw units (metres, rad/s, millimetres)
+  start at angles within about +-1 rad (three standard deviations of the data map to 1 rad;
+  ``1 / std`` sent a third of the data beyond +-1 rad and its tails past +-pi). Presets use no
+  scaling (the paper's circuits). Blocks and ``1 / (3 std)`` were chosen together on validation
+  episodes of a simulated cart-pole robot (docs/results/derived-task/).
 
 Every error is a ``TaskError`` (a ``ValueError``) with a one-line message naming the key.
 """
@@ -100,9 +111,9 @@ def upload_map(obs_dim: int, n_qubits: int, n_layers: int) -> np.ndarray:
     return np.where(index < obs_dim, index, -1)
 
 
-def default_observables(n_qubits: int, n_actions: int) -> tuple[tuple[int, ...], ...]:
-    """The observable of each action (module docstring): Z products over ``a // n + 1``
-    consecutive qubits of the ring from qubit ``a mod n``. ``TaskError`` beyond ``n(n-1)+1``.
+def ring_observables(n_qubits: int, n_actions: int) -> tuple[tuple[int, ...], ...]:
+    """The ring rule (module docstring): Z products over ``a // n + 1`` consecutive qubits of the
+    ring from qubit ``a mod n``. ``TaskError`` beyond ``n(n-1)+1`` actions.
     """
     capacity = n_qubits * (n_qubits - 1) + 1
     if n_actions > capacity:
@@ -114,14 +125,45 @@ def default_observables(n_qubits: int, n_actions: int) -> tuple[tuple[int, ...],
     )
 
 
+def block_observables(n_qubits: int, n_actions: int) -> tuple[tuple[int, ...], ...]:
+    """The block rule (module docstring): ``n_actions`` consecutive blocks of qubits, as equal as
+    possible, the first ``n_qubits mod n_actions`` one longer. ``TaskError`` for more actions than qubits.
+    """
+    if n_actions > n_qubits:
+        raise TaskError(f"task: observables 'blocks' needs at most one action per qubit, "
+                        f"got {n_actions} actions on {n_qubits} qubits")
+    size, longer = divmod(n_qubits, n_actions)
+    starts = [a * size + min(a, longer) for a in range(n_actions + 1)]
+    return tuple(tuple(range(starts[a], starts[a + 1])) for a in range(n_actions))
+
+
+#: Named observable rules of a task file (``observables: blocks``).
+OBSERVABLE_RULES = {"blocks": block_observables, "ring": ring_observables}
+
+
+def default_observables(n_qubits: int, n_actions: int) -> tuple[tuple[int, ...], ...]:
+    """The observable of each derived action (module docstring): the block rule with at most one
+    action per qubit, else the ring rule (``TaskError`` beyond its ``n(n-1)+1`` actions).
+    """
+    if n_actions <= n_qubits:
+        return block_observables(n_qubits, n_actions)
+    return ring_observables(n_qubits, n_actions)
+
+
+#: Standard deviations of the data that a derived input scale maps to 1 rad.
+SCALE_STDS = 3.0
+
+
 def scale_from_data(obs: np.ndarray) -> np.ndarray:
-    """Per-input scale ``1 / std`` over observations ``(N, D)``; 1 where an input is constant."""
+    """Per-input scale ``1 / (SCALE_STDS * std)`` over observations ``(N, D)``; 1 where an input
+    is constant.
+    """
     obs = np.asarray(obs, dtype=float)
     if obs.shape[0] == 0:
         return np.ones(obs.shape[1])
     std = np.std(obs, axis=0)
     tiny = std <= 1e-12 * np.maximum(1.0, np.max(np.abs(obs), axis=0))
-    return np.where(tiny, 1.0, 1.0 / np.where(tiny, 1.0, std))
+    return np.where(tiny, 1.0, 1.0 / (SCALE_STDS * np.where(tiny, 1.0, std)))
 
 
 @dataclass(frozen=True)
@@ -256,9 +298,13 @@ class TaskSpec:
         n_qubits = given.get("n_qubits", min(obs_dim, MAX_QUBITS))
         n_qubits = _integer(n_qubits, "n_qubits", 1, MAX_QUBITS, source)
         observables = given.get("observables")
-        if observables is None:
+        if observables is None or isinstance(observables, str):
+            rule = default_observables if observables is None else OBSERVABLE_RULES.get(observables)
+            if rule is None:
+                raise TaskError(f"{source}: observables must be a list of qubit lists or one of "
+                                f"{', '.join(OBSERVABLE_RULES)}, got {_brief(observables)}")
             try:
-                observables = default_observables(n_qubits, n_actions)
+                observables = rule(n_qubits, n_actions)
             except TaskError as err:
                 raise TaskError(f"{source}: {str(err).removeprefix('task: ')}") from None
         elif not isinstance(observables, list) or not all(isinstance(o, list) for o in observables):

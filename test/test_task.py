@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cq2l_ros.checkpoint import Checkpoint, CheckpointError, GreedyPolicy
 from cq2l_ros.envs import ENVS
@@ -34,8 +36,15 @@ def test_presets_are_the_papers_circuits(env_id):
 def test_derived_defaults_follow_the_documented_rules():
     task = task_for(7, 5)
     assert (task.n_qubits, task.n_layers) == (7, 5)
-    assert task.observables == ((0,), (1,), (2,), (3,), (4,))
+    assert task.observables == ((0, 1), (2, 3), (4,), (5,), (6,))
     assert task.input_scale is None and task.gym_env_id is None
+    # blocks: the paper's CartPole pair readout for 4 inputs and 2 actions
+    assert task_for(4, 2).observables == ((0, 1), (2, 3))
+    assert default_observables(6, 3) == ((0, 1), (2, 3), (4, 5))
+    assert default_observables(4, 3) == ((0, 1), (2,), (3,))
+    assert default_observables(3, 3) == ((0,), (1,), (2,))
+    # more actions than qubits: the ring rule
+    assert default_observables(2, 3) == ((0,), (1,), (0, 1))
     assert default_observables(3, 7) == ((0,), (1,), (2,), (0, 1), (1, 2), (0, 2), (0, 1, 2))
     wide = task_for(12, 3)  # more inputs than qubits: groups of 8 re-uploaded in turn
     assert wide.n_qubits == 8
@@ -44,6 +53,48 @@ def test_derived_defaults_follow_the_documented_rules():
     assert uploads[2].tolist() == list(range(8))
     with pytest.raises(TaskError, match="9 actions need more than 2 qubits"):
         task_for(2, 9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(n_qubits=st.integers(1, 8), data=st.data())
+def test_block_observables_split_the_qubits_into_consecutive_near_equal_blocks(n_qubits, data):
+    n_actions = data.draw(st.integers(1, n_qubits))
+    blocks = default_observables(n_qubits, n_actions)
+    assert len(blocks) == n_actions
+    assert [q for b in blocks for q in b] == list(range(n_qubits))  # consecutive, each qubit once
+    sizes = [len(b) for b in blocks]
+    assert min(sizes) >= 1 and max(sizes) - min(sizes) <= 1 and sizes == sorted(sizes, reverse=True)
+    # the task of n_qubits inputs and n_actions actions reads them, and round-trips through a file's dict
+    task = task_for(n_qubits, n_actions)
+    assert task.observables == blocks and TaskSpec.from_dict(task.to_dict()) == task
+
+
+def test_scale_from_data_maps_three_standard_deviations_to_one_radian():
+    from cq2l_ros.task import scale_from_data
+
+    rng = np.random.default_rng(3)
+    # a robot in millimetres and radians: raw spreads 1e3 apart, one constant input
+    obs = np.column_stack([rng.normal(0, 400.0, 5000), rng.normal(0, 0.05, 5000), np.full(5000, 7.0)])
+    scale = scale_from_data(obs)
+    np.testing.assert_allclose(scale[:2], 1.0 / (3.0 * np.std(obs[:, :2], axis=0)), rtol=1e-12)
+    assert scale[2] == 1.0
+    angles = obs[:, :2] * scale[:2]
+    assert np.mean(np.abs(angles) <= 1.0) > 0.99 and np.max(np.abs(angles)) < np.pi  # within about +-1 rad
+
+
+def test_observable_rules_by_name_in_a_task_file(tmp_path):
+    ring = tmp_path / "ring.yaml"
+    ring.write_text("obs_dim: 4\nn_actions: 2\nobservables: ring\n")
+    assert TaskSpec.from_yaml(ring).observables == ((0,), (1,))  # the single-Z readout stays reachable
+    assert TaskSpec.from_dict({"obs_dim": 6, "n_actions": 3, "observables": "ring"}).observables == ((0,), (1,), (2,))
+    assert TaskSpec.from_dict({"obs_dim": 6, "n_actions": 3, "observables": "blocks"}).observables == (
+        (0, 1), (2, 3), (4, 5))
+    with pytest.raises(TaskError, match="observables 'blocks' needs at most one action per qubit"):
+        TaskSpec.from_dict({"obs_dim": 2, "n_actions": 3, "observables": "blocks"}, "f.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("obs_dim: 4\nn_actions: 2\nobservables: pairs\n")
+    with pytest.raises(TaskError, match=r"bad.yaml: observables must be a list of qubit lists or one of blocks, ring"):
+        TaskSpec.from_yaml(bad)
 
 
 def test_more_inputs_than_qubits_upload_every_input_and_round_trip():
@@ -196,16 +247,17 @@ def test_cq2l_train_with_a_task_file(tmp_path, task_file, capsys):
     checkpoint = Checkpoint.load(out / "checkpoint.json")
     task = checkpoint.task
     assert (task.name, task.obs_dim, task.n_actions, task.n_layers) == ("arm7", 7, 5, 2)
-    # the input scale came from the training data (1/std per input), so raw units give O(1) angles
+    # the input scale came from the training data (1/(3 std) per input), so raw units give O(1) angles
     assert task.input_scale is not None and 1e-4 < task.input_scale[0] < 1e-2 and task.input_scale[1] > 10
     assert Checkpoint.load(out / "selected.json").task == task
     # without a task flag a foreign bag is refused with one line naming the way out
     assert main(["train", str(bag), "--steps", "2", "--out", str(tmp_path / "r2"), "--quiet"]) == 2
     assert "pass --task FILE, or --obs-dim and --n-actions" in capsys.readouterr().err
-    # the two numbers alone: derived task (7 qubits, Z0..Z4)
+    # the two numbers alone: derived task (7 qubits in 5 blocks)
     assert main(["train", str(bag), "--obs-dim", "7", "--n-actions", "5", "--steps", "2", "--select", "none",
                  "--out", str(tmp_path / "r3"), "--quiet"]) == 0
-    assert Checkpoint.load(tmp_path / "r3" / "checkpoint.json").task.observables == ((0,), (1,), (2,), (3,), (4,))
+    assert Checkpoint.load(tmp_path / "r3" / "checkpoint.json").task.observables == (
+        (0, 1), (2, 3), (4,), (5,), (6,))
     # evaluate plays gym tasks only: one line for a robot task
     assert main(["evaluate", str(out / "checkpoint.json")]) == 2
     err = capsys.readouterr().err
