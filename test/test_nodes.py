@@ -504,6 +504,33 @@ def test_trainer_exits_when_done_or_keeps_serving_its_last_model(tmp_path):
         graph.close()
 
 
+def test_trainer_with_exit_when_done_waits_for_a_late_policy_to_get_the_final_model(graph, tmp_path):
+    """Training ends before any policy listens: the trainer waits for exit_wait_subscribers, and the
+    policy that comes later gets the final model before the trainer is done; with nobody coming it
+    is done after exit_wait_timeout.
+    """
+    from cq2l_ros.nodes.trainer_node import TrainerNode
+
+    bag = write_bag(tmp_path / "bag", make_transitions(100), rows_per_message=10)
+    trainer = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=1, subscribe=False, max_updates=20, exit_when_done=True,
+        exit_wait_subscribers=1, exit_wait_timeout=600.0)))
+    assert graph.spin_until(lambda: trainer.finished, 60)
+    graph.spin_for(0.5)
+    assert not trainer.done.done()  # nobody has the final model yet: still serving
+    models = []
+    graph.node("late_policy").create_subscription(String, "cq2l/policy_model", lambda m: models.append(m.data),
+                                                  MODEL_QOS)
+    assert graph.spin_until(lambda: trainer.done.done(), 60)
+    assert graph.spin_until(lambda: models, 10)
+    assert json.loads(models[-1])["metadata"]["updates"] == 20
+
+    alone = graph.add(TrainerNode(context=graph.context, parameter_overrides=params(
+        bags=[str(bag)], min_transitions=1, subscribe=False, max_updates=20, exit_when_done=True,
+        exit_wait_subscribers=2, exit_wait_timeout=0.5)))
+    assert graph.spin_until(lambda: alone.done.done(), 60)  # one subscriber of two: done after the timeout
+
+
 def test_trainer_refuses_exit_when_done_without_max_updates(graph):
     from cq2l_ros.nodes.trainer_node import TrainerNode
 

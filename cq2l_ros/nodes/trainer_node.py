@@ -6,8 +6,10 @@ the subscription between slices. Every ``publish_every`` updates the model goes 
 a checkpoint is written atomically (a failed write is counted, logged and survived). At
 ``max_updates`` training stops with a last model and checkpoint; the node then keeps serving that
 model on ``cq2l/policy_model`` (transient_local: a policy that starts later still gets it) until
-stopped, or with ``exit_when_done`` exits (code 0) once every matched subscriber has acknowledged
-the last model (waiting at most ``EXIT_ACK_TIMEOUT`` seconds);
+stopped, or with ``exit_when_done`` exits (code 0) once ``exit_wait_subscribers`` subscribers of
+the model are matched (waiting at most ``exit_wait_timeout`` seconds: a policy started a little
+later still gets the final model) and every matched subscriber has acknowledged it (waiting at
+most ``EXIT_ACK_TIMEOUT`` seconds);
 ``resume`` continues from it (optimiser state included): learner parameters that differ from
 the checkpoint's config are applied and logged, a linear schedule is re-planned to end at
 ``max_updates``, and settings fixed at the start (encoding, layers, seed, ...) are refused.
@@ -133,6 +135,12 @@ TRAINER_PARAMETERS = (
     Param("exit_when_done", False, "exit (code 0) when max_updates is reached, after the last model and checkpoint "
           "are out (false: keep serving the last model on cq2l/policy_model until stopped)",
           attribute="exit_when_done"),
+    Param("exit_wait_subscribers", 1, "with exit_when_done: subscribers of cq2l/policy_model to wait for before "
+          "exiting, so a policy started a little later still gets the final model (0: do not wait)",
+          minimum=0, maximum=1000, attribute="exit_wait_subscribers"),
+    Param("exit_wait_timeout", 30.0, "with exit_when_done: seconds to wait for exit_wait_subscribers; the node "
+          "exits after that even if fewer came (logged)", minimum=0.0, maximum=86400.0,
+          attribute="exit_wait_timeout"),
     Param("publish_every", 1000, "updates between model messages", minimum=1, maximum=MAX_UPDATES, live=True,
           attribute="publish_every"),
     Param("checkpoint_dir", "", "folder for checkpoint.json ('' = no checkpoints)"),
@@ -404,10 +412,27 @@ class TrainerNode(Node):
             self.get_logger().info(f"training finished: {self.learner.updates} updates; serving the last model on "
                                    f"{MODEL_TOPIC} until stopped")
             return
+        # Polled on a timer, not in a loop here: the executor keeps serving diagnostics meanwhile.
+        self._exit_deadline = time.monotonic() + self.exit_wait_timeout
+        self._exit_timer = self.create_timer(0.05, self._exit_when_subscribed)
+        self._exit_when_subscribed()
+
+    def _exit_when_subscribed(self) -> None:
+        """Completes ``done`` once ``exit_wait_subscribers`` subscribers of the model are matched
+        (or ``exit_wait_timeout`` passed) and the matched ones acknowledged the last model.
+        """
+        if self.done.done():
+            return
+        matched = self.model_pub.get_subscription_count()
+        if matched < self.exit_wait_subscribers and time.monotonic() < self._exit_deadline:
+            return
+        self._exit_timer.cancel()
         acked = self.model_pub.wait_for_all_acked(Duration(seconds=EXIT_ACK_TIMEOUT))
+        missing = (f"; only {matched} of {self.exit_wait_subscribers} subscriber(s) of {MODEL_TOPIC} came in "
+                   f"{self.exit_wait_timeout:g}s" if matched < self.exit_wait_subscribers else "")
         self.get_logger().info(f"training finished: {self.learner.updates} updates; exiting (exit_when_done)"
-                               + ("" if acked else f"; a subscriber did not acknowledge the last model in "
-                                  f"{EXIT_ACK_TIMEOUT:g}s"))
+                               + missing + ("" if acked else f"; a subscriber did not acknowledge the last model in "
+                                            f"{EXIT_ACK_TIMEOUT:g}s"))
         self.done.set_result(self.learner.updates)
 
     def publish_model(self) -> bool:
