@@ -3,7 +3,7 @@
 Its interface (names the package uses nowhere else):
 
 - ``/rig/state``: ``sensor_msgs/JointState``, joints ``trolley`` (position m, velocity m/s) and
-  ``swing`` (angle rad, rate rad/s), stamped at the tick that produced it;
+  ``swing`` (angle rad, rate rad/s), stamped with the moment the tick that produced it took its command;
 - ``/rig/force``: ``std_msgs/Float64`` in newtons, held until the next one (zero-order hold);
 - ``/rig/score``: ``std_msgs/Float32``, 1.0 per step, published with every step;
 - ``/rig/finished``: ``std_msgs/Bool``, published with every step, true on the episode's last;
@@ -216,17 +216,20 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int, echo: 
     truth: dict = {"truth": [], "returns": [], "failures": 0, "truncations": 0, "ticks": 0}
     status = {"episode": 0, "ret": 0.0, "last": None}
 
-    def publish() -> None:
+    def publish(stamp) -> None:
         msg = JointState(name=NAMES, position=[float(robot.state[0]), float(robot.state[2])],
                          velocity=[float(robot.state[1]), float(robot.state[3])], effort=[0.0, 0.0])
-        msg.header.stamp = node.get_clock().now().to_msg()
+        msg.header.stamp = stamp
         state_pub.publish(msg)
         status["last"] = key(robot.state)
 
     def tick() -> None:
         take_commands()
+        # The tick's stamp is the moment it took its commands, not the end of integrating: a
+        # preemption in between must not move the stamp past commands this tick did not take.
+        stamp = node.get_clock().now().to_msg()
         if held["force"] is None:  # waiting for the controller: the start state again
-            publish()
+            publish(stamp)
             return
         if status["episode"] >= episodes:
             return
@@ -242,7 +245,7 @@ def run_driver(rate_hz: float, episodes: int, truth_file: str, seed: int, echo: 
             status["episode"] += 1
             status["ret"] = 0.0
             robot.reset()
-        publish()
+        publish(stamp)
         if applied_pub is not None:
             applied_pub.publish(Float64(data=force))
         score_pub.publish(Float32(data=1.0))
