@@ -28,16 +28,20 @@ def default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def interrupt_after(proc: subprocess.Popen, stream, text: str, delay: float, group: bool = False) -> tuple[str, str]:
+def interrupt_after(proc: subprocess.Popen, stream, text: str, delay: float, group: bool = False,
+                    before_signal=None) -> tuple[str, str]:
     """Read ``stream`` until ``text`` shows (a cold compile may take a while), wait ``delay``,
     send SIGINT and collect the output; the child never outlives the test. With ``group`` (a
     child started in a session of its own) SIGINT goes to its whole process group, as a
-    terminal's Ctrl-C does, its workers included.
+    terminal's Ctrl-C does, its workers included. ``before_signal()``, if given, runs just
+    before the signal is sent (to note what was done by then).
     """
     start, seen = time.monotonic(), ""
     while text not in seen and time.monotonic() - start < 600 and proc.poll() is None:
         seen += stream.read(1)
     time.sleep(delay)
+    if before_signal is not None:
+        before_signal()
     if group:
         os.killpg(proc.pid, signal.SIGINT)
     else:
@@ -124,13 +128,19 @@ def test_sigint_during_cq2l_reproduce_ends_it_as_an_interrupt(tmp_path, jobs):
     # Ctrl-C reaches the workers too; the runs not started yet are dropped, not run to the end first.
     # Sent once the first run is done: the kernels are compiled by then (a KeyboardInterrupt that
     # lands in llvmlite's finalizers while numba compiles is swallowed there, "Exception ignored").
-    _, err = interrupt_after(proc, proc.stderr, "[1/8]", 0.5, group=True)
+    finished = tmp_path / "work"
+    done_at_signal = []
+    _, err = interrupt_after(proc, proc.stderr, "[1/8]", 0.5, group=True,
+                             before_signal=lambda: done_at_signal.append(len(list(finished.glob("**/run.json")))))
     assert proc.returncode == 130, err[-2000:]
     # (A worker stopped inside numba's compiler may print llvmlite's "Exception ignored" note.)
     assert "RuntimeError" not in err and "failed (exit code" not in err, err[-2000:]
     assert err.strip().endswith("cq2l reproduce: interrupted")
-    # Of the part's 8 runs only the first, and at most one more per worker, ended; the others never started.
-    assert len(list((tmp_path / "work").glob("**/run.json"))) <= 1 + 2 * int(jobs)
+    # Only the runs done when Ctrl-C came, and what each worker had under way (a vectorised group
+    # ends two runs at once), ended; nothing started after it (a loaded machine may end more
+    # before the signal lands: they are counted then), and the part never ran to its end.
+    ended = len(list(finished.glob("**/run.json")))
+    assert ended <= done_at_signal[0] + 2 * int(jobs) and ended < 8
 
 
 # Ctrl-C while numba compiles or loads a kernel lands inside an ``exec`` of generated source:
