@@ -18,7 +18,11 @@ from cq2l_ros.nodes.robot_io import COMMAND_QOS, SENSOR_QOS
 
 MAPPING = "config/robot_mountaincar.yaml"
 ENV_ID = "MountainCar-v0"
-TOPICS = ["joint_states", "cmd", "episode", "reward", "episode_end"]
+# Types named, not taken from the graph: a publisher of an earlier test in this ROS domain (a
+# CartPole robot's Float64 cmd) may still be in discovery, and one context cannot hold a topic
+# under two types (the bridge's Float64MultiArray subscription would then fail).
+TOPICS = ["joint_states:sensor_msgs/msg/JointState", "cmd:std_msgs/msg/Float64MultiArray",
+          "episode:std_msgs/msg/UInt32", "reward:std_msgs/msg/Float32", "episode_end:std_msgs/msg/Bool"]
 
 
 def physics_actions(transitions) -> list[set[int]]:
