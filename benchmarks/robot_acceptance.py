@@ -36,7 +36,6 @@ import csv
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -49,6 +48,8 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "test"))
+
+from stress_common import stop_process as stop  # noqa: E402
 
 from cq2l_ros.threads import limit_threads  # noqa: E402
 
@@ -76,18 +77,6 @@ def start(args: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen(args, stdout=log.open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT)
 
 
-def stop(proc: subprocess.Popen | None) -> int | None:
-    """SIGINT (a node's clean stop), then kill after 20 s."""
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def wait_for(condition, timeout: float, what: str, procs: list[subprocess.Popen]) -> None:

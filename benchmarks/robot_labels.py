@@ -24,7 +24,6 @@ import argparse
 import copy
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from stress_common import stop_process as stop  # noqa: E402
 
 from cq2l_ros.threads import limit_threads  # noqa: E402
 
@@ -84,15 +85,6 @@ def start(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
                             stdin=subprocess.DEVNULL, cwd=ROOT)
 
 
-def stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def physics_actions(transitions) -> np.ndarray:

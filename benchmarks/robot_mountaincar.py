@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -51,6 +50,8 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from stress_common import stop_process as stop  # noqa: E402
 
 from cq2l_ros.threads import limit_threads  # noqa: E402
 
@@ -110,16 +111,6 @@ def start(args: list[str], log: Path) -> subprocess.Popen:
                             stdin=subprocess.DEVNULL, cwd=ROOT)
 
 
-def stop(proc: subprocess.Popen) -> int:
-    """SIGINT, then SIGKILL after 20 s; the exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def cq2l(*args: str, log: Path) -> str:

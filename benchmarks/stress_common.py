@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
+import subprocess
 import tempfile
 import time
 from collections.abc import Callable
@@ -39,3 +41,17 @@ def run_alone(name: str, doc: str | None, run: Callable[..., dict], ok: Callable
     passed = ok(report)
     print(f"{name}: OK" if passed else f"{name}: FAILED")
     return 0 if passed else 1
+
+
+def stop_process(proc: subprocess.Popen | None, timeout: float = 20.0) -> int | None:
+    """SIGINT (a node's clean stop), then kill after ``timeout`` seconds; the exit code (None: no process)."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
