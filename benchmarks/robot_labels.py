@@ -35,7 +35,9 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "test"))
 
+from rig_driver import replayed_actions  # noqa: E402
 from stress_common import stop_process as stop  # noqa: E402
 
 from cq2l_ros.threads import limit_threads  # noqa: E402
@@ -87,22 +89,6 @@ def start(args: list[str], log: Path, nice: int = 0) -> subprocess.Popen:
 
 
 
-def physics_actions(transitions) -> np.ndarray:
-    """The CartPole-v0 action reproducing each transition's next state from its state (-1: neither)."""
-    import gymnasium as gym
-
-    env = gym.make("CartPole-v0").unwrapped
-    env.reset(seed=0)
-    out = np.full(len(transitions), -1)
-    for i, (obs, nxt) in enumerate(zip(transitions.obs, transitions.next_obs)):
-        for action in (0, 1):
-            env.state = np.array(obs, dtype=np.float64)
-            env.step(action)
-            if np.allclose(env.state, nxt, atol=1e-9):
-                out[i] = action
-                break
-    return out
-
 
 def record(rate: float, seconds: float, workdir: Path, seed: int) -> Path:
     """Record the robot at ``rate`` for about ``seconds`` of play; the bag."""
@@ -145,7 +131,7 @@ def measure(bag: Path) -> dict:
     row: dict = {}
     for name, mapping in (("command_topic", RobotMapping.from_dict(source)), ("applied", applied_mapping)):
         transitions, summary = read_robot_bag(bag, mapping)
-        truth = physics_actions(transitions)
+        truth = replayed_actions(transitions)
         one_step = truth >= 0
         wrong = int(np.sum(truth[one_step] != transitions.actions[one_step]))
         row[name] = {"transitions": len(transitions), "wrong": wrong,

@@ -295,6 +295,23 @@ def run_controller(epsilon: float, seed: int, subscribers: int = 1) -> None:
         rclpy.try_shutdown()
 
 
+def replayed_actions(transitions) -> np.ndarray:
+    """The CartPole-v0 action that takes each transition's state to its next state (-1: neither does)."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v0").unwrapped
+    env.reset(seed=0)
+    out = np.full(len(transitions), -1)
+    for i, (obs, nxt) in enumerate(zip(transitions.obs, transitions.next_obs)):
+        for action in (0, 1):
+            env.state = np.array(obs, dtype=np.float64)
+            env.step(action)
+            if np.allclose(env.state, nxt, atol=1e-9):
+                out[i] = action
+                break
+    return out
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("role", choices=("driver", "controller"))

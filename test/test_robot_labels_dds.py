@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rig_driver import MAPPING, key, wrong_labels
+from rig_driver import MAPPING, key, replayed_actions, wrong_labels
 
 from cq2l_ros.robot.mapping import RobotMapping
 from cq2l_ros.robot.transitions import read_robot_bag
@@ -128,21 +128,6 @@ def test_a_foreign_drivers_echo_of_the_applied_force_labels_exactly_at_200_hz(tm
     commanded, _ = read_robot_bag(bag, RobotMapping.from_dict(MAPPING))
     assert wrong_labels(commanded, ground)[0] == summary.label_disagreements
 
-
-def replayed_actions(transitions) -> np.ndarray:
-    """The CartPole-v0 action that takes each transition's state to its next state (-1: neither does)."""
-    import gymnasium as gym
-
-    env = gym.make("CartPole-v0").unwrapped
-    env.reset(seed=0)
-    out = np.full(len(transitions), -1)
-    for i, (obs, nxt) in enumerate(zip(transitions.obs, transitions.next_obs)):
-        for action in (0, 1):
-            env.state = np.array(obs, dtype=np.float64)
-            env.step(action)
-            if np.allclose(env.state, nxt, atol=1e-9):
-                out[i] = action
-    return out
 
 
 def test_the_simulated_robot_reports_what_it_applied_even_behind_a_slow_link(graph, tmp_path):
